@@ -11,6 +11,7 @@ and passes the instance as ``settings``.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -19,6 +20,25 @@ import can
 # Route keys: an extended (29-bit) id is kept apart from the 11-bit id of the same number by
 # this bit, as SocketCAN's CAN_EFF_FLAG does.
 EXTENDED = 1 << 31
+
+
+class Frame(can.Message):
+    """The frames the driver layer builds: a ``can.Message`` whose deep copy is one
+    constructor call. python-can's virtual bus deep-copies every frame it delivers, and
+    ``Message.__deepcopy__`` (python-can 4.6) sends the data bytearray through ``copy``'s
+    generic reduce path: 6.2 µs a frame, 3.7 of them the bytearray; this copy costs ~1 µs
+    (``python -m tests.bench.bench_floor``). Anything that takes a ``can.Message`` takes it."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> Frame:
+        ch = self.channel
+        return Frame(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                     is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
+                     is_error_frame=self.is_error_frame,
+                     channel=ch if ch is None or isinstance(ch, (str, int)) else copy.deepcopy(ch, memo),
+                     dlc=self.dlc, data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
+                     bitrate_switch=self.bitrate_switch, error_state_indicator=self.error_state_indicator)
 
 
 def route_key_of(msg: can.Message) -> int:

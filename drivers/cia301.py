@@ -9,6 +9,7 @@ from enum import IntEnum
 
 import can
 
+from .base import Frame
 from .errors import payload
 
 NMT_ID = 0x000
@@ -66,7 +67,7 @@ def encode_nmt(command: int, node_id: int = 0) -> can.Message:
     """node_id 0 addresses every node."""
     if not 0 <= node_id <= 127:
         raise ValueError(f"NMT node id {node_id} outside 0..127")
-    return can.Message(arbitration_id=NMT_ID, is_extended_id=False, data=bytes((int(command), node_id)))
+    return Frame(arbitration_id=NMT_ID, is_extended_id=False, data=bytes((int(command), node_id)))
 
 
 def decode_nmt(msg: can.Message) -> Nmt:
@@ -76,11 +77,11 @@ def decode_nmt(msg: can.Message) -> Nmt:
 
 def encode_sync(counter: int | None = None) -> can.Message:
     data = b"" if counter is None else bytes((counter,))
-    return can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=data, dlc=len(data))
+    return Frame(arbitration_id=SYNC_ID, is_extended_id=False, data=data, dlc=len(data))
 
 
 def encode_heartbeat(node_id: int, state: int) -> can.Message:
-    return can.Message(arbitration_id=HEARTBEAT_BASE + node_id, is_extended_id=False, data=bytes((int(state),)))
+    return Frame(arbitration_id=HEARTBEAT_BASE + node_id, is_extended_id=False, data=bytes((int(state),)))
 
 
 def decode_heartbeat(msg: can.Message) -> Heartbeat:
@@ -90,7 +91,7 @@ def decode_heartbeat(msg: can.Message) -> Heartbeat:
 
 def encode_emcy(node_id: int, error_code: int, error_register: int, manufacturer: bytes = b"") -> can.Message:
     data = struct.pack("<HB", error_code, error_register) + manufacturer[:5].ljust(5, b"\x00")
-    return can.Message(arbitration_id=EMCY_BASE + check_node_id(node_id), is_extended_id=False, data=data)
+    return Frame(arbitration_id=EMCY_BASE + check_node_id(node_id), is_extended_id=False, data=data)
 
 
 def decode_emcy(msg: can.Message) -> Emcy:

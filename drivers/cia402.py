@@ -49,6 +49,7 @@ import can
 
 from . import cia301, sdo
 from .cia301 import EMCY_BASE, HEARTBEAT_BASE, RPDO_BASE, SDO_TX_BASE, TPDO_BASE, NmtCommand, NmtState
+from .base import Frame
 from .errors import BowdendError, payload
 
 # --- object dictionary entries (CiA 402 / CiA 301) -------------------------------------------
@@ -196,7 +197,7 @@ def _i32(value: int, what: str) -> int:
 
 
 def encode_rpdo(cob_id: int, controlword: int, target: int) -> can.Message:
-    return can.Message(arbitration_id=cob_id, is_extended_id=False,
+    return Frame(arbitration_id=cob_id, is_extended_id=False,
                        data=_RPDO.pack(controlword & 0xFFFF, _i32(target, "target position")))
 
 
@@ -205,7 +206,7 @@ def decode_rpdo(msg: can.Message) -> Rpdo:
 
 
 def encode_tpdo(cob_id: int, statusword: int, position: int) -> can.Message:
-    return can.Message(arbitration_id=cob_id, is_extended_id=False,
+    return Frame(arbitration_id=cob_id, is_extended_id=False,
                        data=_TPDO.pack(statusword & 0xFFFF, _i32(position, "position actual value")))
 
 

@@ -26,6 +26,7 @@ import can
 
 from .cia301 import EMCY_BASE, HEARTBEAT_BASE, SDO_TX_BASE, TPDO_BASE, check_node_id
 from . import cia301, sdo
+from .base import Frame
 from .errors import payload
 
 TPDO1_COMM = 0x1800
@@ -43,7 +44,7 @@ class Position:
 
 def encode_position(node_id: int, counts: int, pdo: int = 1) -> can.Message:
     counts = ((int(counts) + 2**31) % 2**32) - 2**31  # wrap like a 32-bit register
-    return can.Message(arbitration_id=TPDO_BASE[pdo - 1] + check_node_id(node_id), is_extended_id=False,
+    return Frame(arbitration_id=TPDO_BASE[pdo - 1] + check_node_id(node_id), is_extended_id=False,
                        data=_I32.pack(counts))
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import can
 
-from .base import EXTENDED
+from .base import EXTENDED, Frame
 from .errors import BowdendError, MalformedFrame
 
 TWO_PI = 2.0 * math.pi
@@ -165,7 +165,7 @@ class DbcSensorSettings:
 
 
 def _frame(message, values: dict) -> can.Message:
-    return can.Message(arbitration_id=message.frame_id, is_extended_id=message.is_extended_frame,
+    return Frame(arbitration_id=message.frame_id, is_extended_id=message.is_extended_frame,
                        data=message.encode(values))
 
 

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 
 import can
 
+from .base import Frame
 from .errors import BowdendError, MalformedFrame, payload
 
 ENTER_MOTOR_MODE = bytes.fromhex("FF FF FF FF FF FF FF FC")
@@ -115,7 +116,7 @@ class Special:
 
 
 def _msg(can_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=can_id, is_extended_id=False, data=data)
+    return Frame(arbitration_id=can_id, is_extended_id=False, data=data)
 
 
 def encode_enter(can_id: int) -> can.Message:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import can
 
+from .base import Frame
 from .errors import BowdendError, payload
 
 
@@ -131,7 +132,7 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
 
 
 def _msg(node_id: int, cmd: Cmd, data: bytes = b"", *, rtr: bool = False, dlc: int | None = None) -> can.Message:
-    return can.Message(
+    return Frame(
         arbitration_id=arbitration_id(node_id, cmd),
         is_extended_id=False,
         is_remote_frame=rtr,

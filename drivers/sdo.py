@@ -24,6 +24,7 @@ from typing import NamedTuple
 import can
 
 from .cia301 import SDO_RX_BASE, SDO_TX_BASE, check_node_id
+from .base import Frame
 from .errors import MalformedFrame, payload
 
 # Command specifiers (the top three bits of byte 0)
@@ -129,7 +130,7 @@ class Unsupported:          # a segmented/block transfer frame: not spoken here
 # --- encoders ------------------------------------------------------------------------------
 
 def _msg(arb_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=arb_id, is_extended_id=False, data=data, dlc=8)
+    return Frame(arbitration_id=arb_id, is_extended_id=False, data=data, dlc=8)
 
 
 def _check(index: int, subindex: int) -> None:

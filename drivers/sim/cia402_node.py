@@ -28,7 +28,7 @@ import threading
 import can
 
 from .. import cia301, sdo
-from ..base import SimTiming
+from ..base import Frame, SimTiming
 from ..cia301 import HEARTBEAT_BASE, NmtCommand, NmtState
 from ..cia402 import (CONTROLWORD, MODE_CSP, MODES_DISPLAY, MODES_OF_OPERATION, PDO_INVALID, POSITION_ACTUAL,
                       STATUSWORD, TARGET_POSITION, Cia402Settings, State)
@@ -380,7 +380,7 @@ class SimCia402:
             if valid and 1 <= ttype <= 240 and entries:
                 data = b"".join(self.od[(i, s)].to_bytes(bits // 8, "little", signed=self.fmt[(i, s)][-1].islower())
                                 for i, s, bits in entries)
-                out.append(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
+                out.append(Frame(arbitration_id=cob, is_extended_id=False, data=data))
         hb = self.od[(0x1017, 0)] / 1e3
         if hb and t + 1e-9 >= self._next_hb:
             self._next_hb = max(self._next_hb + hb, t)

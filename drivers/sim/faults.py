@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import can
 
 from .. import cia301
+from ..base import Frame
 
 BUS_OFF_ERROR_ID = 0x040      # CAN_ERR_BUSOFF
 CRTL_ERROR_ID = 0x004         # CAN_ERR_CRTL
@@ -62,7 +63,7 @@ class FaultyBus(can.BusABC):
             if f.kind == "corrupt":
                 self._count("corrupt")
                 data = bytes(msg.data)[: f.amount]
-                out = [can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                out = [Frame(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                                    data=data, dlc=len(data))]
         for m in out:
             self.inner.send(m, timeout)
@@ -75,12 +76,12 @@ class FaultyBus(can.BusABC):
         for f in self._active(True, None):
             if f.kind == "bus_off":
                 self._count("bus_off")
-                self.inner.send(can.Message(arbitration_id=BUS_OFF_ERROR_ID, is_error_frame=True, dlc=8,
+                self.inner.send(Frame(arbitration_id=BUS_OFF_ERROR_ID, is_error_frame=True, dlc=8,
                                             data=bytes(8)))
             elif f.kind == "error_flood":
                 for _ in range(f.amount):
                     self._count("error_flood")
-                    self.inner.send(can.Message(arbitration_id=CRTL_ERROR_ID, is_error_frame=True, dlc=8,
+                    self.inner.send(Frame(arbitration_id=CRTL_ERROR_ID, is_error_frame=True, dlc=8,
                                                 data=bytes((0, 0x04, 0, 0, 0, 0, 0, 0))))
 
     # host -> node
