@@ -69,7 +69,8 @@ def print_summary(result, out=sys.stdout) -> None:
         f"tracking RMSE    {_fmt(e.rmse, ' rad')} (last half {_fmt(e.rmse_last_half, ' rad')})",
         f"peak error       {_fmt(e.peak, ' rad')} (last half {_fmt(e.peak_last_half, ' rad')})",
         f"estimates        m={est.m:.4f} c_r={est.c_r:+.4f} c_l={est.c_l:+.4f} rad",
-        f"step_ns          p50 {result.step_ns_p50:.0f}, p99 {result.step_ns_p99:.0f}",
+        f"step_ns          p50 {result.step_ns_p50:.0f}, p99 {result.step_ns_p99:.0f} "
+        f"({result.prepared_ticks} of {result.running_ticks} tracking ticks prepared in the spin)",
         f"drive idle       {'yes' if result.drive_idle else 'NO'}",
         f"log              {result.log_path or '(none)'}",
     ]

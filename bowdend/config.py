@@ -42,6 +42,9 @@ class LoopConfig:
     # auto: SYNC every tick when a device needs it (or the in-process sim runs); always: every
     # tick regardless (for `bowdend sim` in another process with protocols that do not use SYNC)
     sync: str = field(default="auto", metadata=_check(choices=("auto", "always")))
+    # In the spin before each deadline: drain the bus and compute the controller step from
+    # the feedback already there, so the deadline only sends (recomputed if a frame arrives).
+    prepare: bool = True
 
 
 # Keys of a motor/joint section that are not listed here belong to the selected

@@ -39,6 +39,10 @@ Flag = schema.Flag
 _STALE_MOTOR, _STALE_JOINT, _HOLD, _FAULT = (int(f) for f in (Flag.STALE_MOTOR, Flag.STALE_JOINT, Flag.HOLD, Flag.FAULT))
 STEP_RING = 1 << 17            # step_ns / wake_late_ns samples kept for the summary (~131 s at 1 kHz)
 NAN = math.nan
+# The spin-window work stops this close to the deadline (one drain of a few frames fits), and
+# the controller step is only run ahead with at least PREP_GUARD_NS left (a cold step fits).
+IDLE_GUARD_NS = 15_000
+PREP_GUARD_NS = 60_000
 
 
 class Phase(IntEnum):
@@ -123,6 +127,9 @@ class Daemon:
         self._handlers = {Phase.STARTING: self._starting, Phase.ENABLING: self._enabling,
                           Phase.RUNNING: self._running, Phase.STOPPING: self._stopping}
         self.latest: schema.TickRecord | None = None
+        self._prep = None               # (tick, frames received, ctrl, out, cur): run ahead in the spin
+        self._prep_guard_ns = PREP_GUARD_NS
+        self._checks = -1               # the tick whose RUNNING checks run after its send
         self.last_tick_ns = 0           # monotonic time the last tick finished (for health checks)
         self.started_ns = 0
         block = 100
@@ -214,26 +221,57 @@ class Daemon:
                         f"(axis state {getattr(self.motor, 'axis_state', '?')})")
         return self.hold, 0, self.motor.command_frames(self.hold)
 
-    def _running(self, wake: Wake) -> tuple[float, int, list[can.Message]]:
-        k = wake.tick - self.run_tick0
+    def _control(self, tick: int, joint_fresh: bool):
+        """The RUNNING tick's controller step for ``tick`` from what the adapters hold now.
+        Reads daemon state, changes none: the spin before the deadline may run it ahead."""
         T = self.period_ns / 1e9
-        t = k * T
+        t = (tick - self.run_tick0) * T
         ref, ref_v = self.reference.at(t)
         tgt, tgt_v = self.reference.at(t + self.controller.delay_ticks * T)
-        joint_fresh = self.joint_stale == 0
-        joint = self.encoder.position
         tension = self.tension.value if self.tension_used and self.tension.value is not None else 0.0
-        self.ctrl, out = self.controller.step(self.params, self.ctrl,
-                                              ad.ControllerInput(ref, tgt, tgt_v, joint, joint_fresh, tension))
+        ctrl, out = self.controller.step(self.params, self.ctrl,
+                                         ad.ControllerInput(ref, tgt, tgt_v, self.encoder.position, joint_fresh,
+                                                            tension))
+        return ctrl, out, (ref, ref_v, tgt, tgt_v, out.error)
+
+    def _rx_total(self) -> int:
+        return self.ios[0].received if len(self.ios) == 1 else sum(io.received for io in self.ios)
+
+    def _idle(self, tick: int, remaining_ns: int) -> None:
+        """Spin-window work before ``tick``'s deadline: take the frames that are there and,
+        RUNNING, compute the step from them. The deadline uses it only if no frame came since."""
+        for io in self.ios:
+            io.drain(tick)
+        prep = self._prep
+        if (self.phase == Phase.RUNNING and self._stop_reason is None and remaining_ns > self._prep_guard_ns
+                and (prep is None or prep[0] != tick or prep[1] != self._rx_total())):
+            self._prep = None
+            ctrl, out, cur = self._control(tick, self.encoder.samples != self._joint_seen)
+            self._prep = (tick, self._rx_total(), ctrl, out, cur)
+
+    def _running(self, wake: Wake) -> tuple[float, int, list[can.Message]]:
+        prep, self._prep = self._prep, None
+        if prep is not None and prep[0] == wake.tick and prep[1] == self._rx_total():
+            self.ctrl, out, self._cur = prep[2], prep[3], prep[4]
+            self.result.prepared_ticks += 1
+        else:
+            self.ctrl, out, self._cur = self._control(wake.tick, self.joint_stale == 0)
         self.hold = out.command
-        self.stats.add(out.error)
-        self._win_sq += out.error * out.error
+        self._checks = wake.tick
+        return out.command, out.flags, self.motor.command_frames(out.command)
+
+    def _running_checks(self, wake: Wake) -> None:
+        """After the command is out: what a RUNNING tick's result means for the next one
+        (statistics, faults, the run's end). Nothing here changes this tick's command."""
+        err = self._cur[4]
+        self.stats.add(err)
+        self._win_sq += err * err
         self._win_n += 1
         if self._win_n >= self._win_block:
             self._win.append((self._win_sq, self._win_n))
             self._win_sq, self._win_n = 0.0, 0
-        self._cur = (ref, ref_v, tgt, tgt_v, out.error)
         self._check_faults()
+        joint = self.encoder.position
         lim = self.cfg.safety.joint_limits
         if lim is not None and joint is not None and not lim[0] <= joint <= lim[1]:
             self._fault(f"joint position {joint:.4f} rad outside safety.joint_limits [{lim[0]}, {lim[1]}]")
@@ -245,9 +283,8 @@ class Daemon:
             self._fault(f"joint feedback stale for {self.joint_stale} ticks (limit {self.stale_limit})")
         if self.tension_used and self.tension_stale >= self.stale_limit:
             self._fault(f"tension feedback stale for {self.tension_stale} ticks (limit {self.stale_limit})")
-        if self.duration is not None and t >= self.duration:
+        if self.duration is not None and (wake.tick - self.run_tick0) * self.period_ns / 1e9 >= self.duration:
             self.request_stop("duration elapsed")
-        return out.command, out.flags, self.motor.command_frames(out.command)
 
     def _stopping(self, wake: Wake) -> tuple[float, int, list[can.Message]]:
         n = wake.tick - self.phase_started
@@ -279,6 +316,7 @@ class Daemon:
             self.log.info("stopping", reason=self._stop_reason)
             self._enter(Phase.STOPPING, wake)
         self._cur = (NAN, NAN, NAN, NAN, NAN)
+        self._checks = -1
         command, flags, frames = self._handlers[self.phase](wake)
         joint_frames = self._joint_out + self.encoder.poll_frames()
         self._joint_out = []
@@ -291,6 +329,8 @@ class Daemon:
             self.motor_io.send(frames + self._motor_sync)
             self.joint_io.send(joint_frames + self._joint_sync)
         step_ns = self.clock() - woke
+        if self._checks == wake.tick:
+            self._running_checks(wake)
         if self.motor_stale:
             flags |= _STALE_MOTOR
         if self.joint_stale:
@@ -394,9 +434,11 @@ class Daemon:
                       delay_ticks=self.controller.delay_ticks, log=self.result.log_path)
         try:
             self.started_ns = self.clock()
+            idle = self._idle if lp.prepare else None
+            guard = IDLE_GUARD_NS
             self.ticker.start()
             while self.phase != Phase.DONE:
-                self._tick(self.ticker.wait())
+                self._tick(self.ticker.wait(idle, guard))
         except BaseException as exc:
             # A bug or an interrupt inside the tick: make the drive safe before anything else.
             self.result.fault = self.result.fault or f"internal error: {exc!r}"

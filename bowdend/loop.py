@@ -41,9 +41,13 @@ class Ticker:
         self.t0 = self.clock()
         self.next_tick = 0
 
-    def wait(self) -> Wake:
+    def wait(self, idle: Callable[[int, int], None] | None = None, idle_guard_ns: int = 0) -> Wake:
         """Block until the next deadline. If we are already past the *following*
-        deadline, skip to the latest one passed and count the skipped ones."""
+        deadline, skip to the latest one passed and count the skipped ones.
+
+        ``idle(tick, remaining_ns)`` is called over and over while spinning, as long as more
+        than ``idle_guard_ns`` remain: the daemon drains the bus and prepares the tick's
+        command there, so the deadline finds the work done. Never called on a late tick."""
         k = self.next_tick
         deadline = self.t0 + k * self.period_ns
         now = self.clock()
@@ -59,6 +63,10 @@ class Ticker:
             if remaining > self.spin_ns:
                 self.sleep((remaining - self.spin_ns) / 1e9)
             now = self.clock()
+            if idle is not None:
+                while deadline - now > idle_guard_ns:
+                    idle(k, deadline - now)
+                    now = self.clock()
             while now < deadline:
                 now = self.clock()
         self.next_tick = k + 1
@@ -73,12 +81,30 @@ class RealtimeReport:
     refused: list[str]
 
 
+PR_SET_TIMERSLACK = 29          # linux/prctl.h
+TIMER_SLACK_NS = 1000
+
+
+def _prctl(option: int, value: int) -> int:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(option, ctypes.c_ulong(value), 0, 0, 0)
+    except (OSError, AttributeError):     # not Linux
+        return -1
+
+
 def setup_realtime(priority: int | None, cpus: tuple[int, ...] | None, lock_memory: bool,
                    gc_freeze: bool) -> RealtimeReport:
     """Apply what is permitted; report what is not. Call from the loop thread."""
     applied, refused = [], []
     sys.setswitchinterval(1e-4)   # other threads (log writer, sim) give the GIL back quickly
     applied.append("switchinterval=100us")
+    # The kernel may wake a SCHED_OTHER sleeper up to 50 µs late (timer slack) to batch
+    # timers: that comes out of the spin window, where the tick's work is prepared.
+    if _prctl(PR_SET_TIMERSLACK, TIMER_SLACK_NS) == 0:
+        applied.append(f"timerslack={TIMER_SLACK_NS}ns")
+    else:
+        refused.append(f"timerslack: {os.strerror(ctypes.get_errno())}")
     if cpus:
         try:
             os.sched_setaffinity(0, set(cpus))
@@ -106,6 +132,7 @@ def setup_realtime(priority: int | None, cpus: tuple[int, ...] | None, lock_memo
 
 
 def teardown_realtime() -> None:
+    _prctl(PR_SET_TIMERSLACK, 0)        # 0: back to the thread's default slack
     gc.enable()
     gc.unfreeze()
     try:

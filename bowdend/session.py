@@ -26,6 +26,7 @@ NAN = math.nan
 class RunResult:
     ticks: int = 0
     running_ticks: int = 0
+    prepared_ticks: int = 0     # RUNNING ticks whose step was computed in the spin (loop.prepare)
     missed: int = 0
     errors: ErrorSummary | None = None
     estimates: Backlash | None = None

@@ -21,6 +21,8 @@ calls a tick makes and reports p50/p99 per segment:
     other    the rest of step_ns (stale counters, stop check, SYNC append, poll_frames)
     record   after step_ns: flags, TickRecord, rings, counters (and the log write)
     write    TickLogWriter.write (the queue append)
+    prep     before the deadline, outside step_ns: the spin window's drains and the
+             controller step run ahead (loop.prepare), summed over the spin
 
 The wrappers cost ~0.2 µs per wrapped call, so instrumented step_ns reads higher
 than the plain runs; segment shares are what they are for.
@@ -52,7 +54,7 @@ from bowdend.log import schema
 from bowdend.log import writer as writer_mod
 from tests.bench import common
 
-SEGMENTS = ("recv", "decode", "drain", "control", "encode", "send", "other", "record", "write")
+SEGMENTS = ("recv", "decode", "drain", "control", "encode", "send", "other", "record", "write", "prep")
 RUNNING = int(schema.Phase.RUNNING)
 
 
@@ -88,6 +90,14 @@ class TickProbe:
         for ph, h in list(d._handlers.items()):
             d._handlers[ph] = timed("phase", h)
         self._write_wrapped = False
+        spin = [0]
+        orig_idle = d._idle
+
+        def idle(*a):
+            t0 = perf()
+            orig_idle(*a)
+            spin[0] += perf() - t0
+        d._idle = idle
         orig_tick = d._tick
         cols, keep = self.cols, self.keep
 
@@ -97,6 +107,7 @@ class TickProbe:
                 self._write_wrapped = True
             for k in acc:
                 acc[k] = 0
+            prep, spin[0] = spin[0], 0
             t0 = perf()
             orig_tick(wake)
             total = perf() - t0
@@ -116,6 +127,7 @@ class TickProbe:
             cols["other"][i] = step - acc["drain"] - acc["phase"] - acc["send"]
             cols["record"][i] = total - step - acc["write"]
             cols["write"][i] = acc["write"]
+            cols["prep"][i] = prep
             cols["phase_h"][i] = acc["phase"]
             keep[i] = rec.phase == RUNNING
             self.i = i + 1

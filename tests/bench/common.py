@@ -168,8 +168,8 @@ class WakeRecorder:
         orig = ticker.wait
         late, skipped = self.late, self.skipped
 
-        def wait():
-            w = orig()
+        def wait(*a):
+            w = orig(*a)
             i = self.i
             if i < n:
                 late[i] = w.late_ns

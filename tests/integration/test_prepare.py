@@ -1,0 +1,132 @@
+"""loop.prepare: the controller step run ahead in the spin window must change when work is
+done, never what is sent. The same frames, arriving at the same points of each period
+(early, in the spin before and after the step ran ahead, inside the idle guard, after the
+deadline), must give the same commands bit for bit with prepare on and off."""
+
+from __future__ import annotations
+
+import collections
+import random
+
+import pytest
+
+from bowdend import build
+from bowdend.daemon import Daemon
+from bowdend.log import schema
+
+from .conftest import make_cfg
+
+# Where in the period after its tick a reply lands (fraction of the period); the spin
+# window is the last 20 % (loop.spin_us 200 at 1 kHz).
+ARRIVALS = ((0.05, 0.5),    # long before the spin: the step is run ahead on it
+            (0.85, 0.15),   # in the spin after an ahead step on stale data: run ahead again
+            (0.96, 0.15),   # in the spin, too close to run ahead again: computed at the deadline
+            (0.999, 0.1),   # inside the idle guard: the deadline's own drain takes it
+            (1.3, 0.1))     # after the next deadline: that tick sees stale feedback
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 10**9
+
+    def clock(self) -> int:
+        self.now += 1000                 # 1 µs per read
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += int(s * 1e9)
+
+
+class DelayedBus:
+    """The daemon's bus: every frame it sends is handled by the rig at once; the rig's
+    replies are released to the daemon at a seeded point of the period (FIFO)."""
+
+    def __init__(self, fc: FakeClock, seed: int) -> None:
+        self.fc = fc
+        self.rng = random.Random(seed)
+        self.rx: collections.deque = collections.deque()
+        self.rig = None
+        self.daemon: Daemon | None = None
+        self.sent: list[tuple[int, bytes]] = []
+        self._release = {}
+
+    def _release_at(self, tick: int) -> int:
+        if tick not in self._release:       # the same draw for a tick in every run
+            r, acc = self.rng.random(), 0.0
+            for frac, p in ARRIVALS:
+                acc += p
+                if r < acc:
+                    break
+            t = self.daemon.ticker
+            self._release[tick] = t.t0 + round((tick + frac) * t.period_ns)
+        return self._release[tick]
+
+    def send(self, msg, timeout=None) -> None:
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+        self.rig.handle(msg, self.rig.bus)
+
+    def deliver(self, msg) -> None:          # the rig's side
+        tick = self.daemon.ticker.next_tick - 1
+        self.rx.append((self._release_at(tick) if tick >= 0 else 0, msg))
+
+    def recv(self, timeout=None):
+        if self.rx and self.rx[0][0] <= self.fc.now:
+            return self.rx.popleft()[1]
+        return None
+
+    def set_filters(self, filters=None) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
+class _RigSide:
+    def __init__(self, peer: DelayedBus) -> None:
+        self.peer = peer
+
+    def send(self, msg, timeout=None) -> None:
+        self.peer.deliver(msg)
+
+    def shutdown(self) -> None:
+        pass
+
+
+class Records:
+    def __init__(self) -> None:
+        self.rows: list[tuple] = []
+
+    def write(self, rec) -> None:
+        # everything but the timing fields, which differ by design (repr: NaN == NaN)
+        self.rows.append(tuple(repr(v) if isinstance(v, float) else v
+                               for k, v in rec._asdict().items() if k not in ("wake_late_ns", "step_ns")))
+
+
+def run(prepare: bool, seed: int, *overrides: str):
+    cfg = make_cfg(f"loop.prepare={'true' if prepare else 'false'}", "safety.feedback_timeout=0.05", *overrides)
+    fc = FakeClock()
+    bus = DelayedBus(fc, seed)
+    rig = build.sim_rig(cfg, _RigSide(bus))
+    bus.rig = rig
+    rec = Records()
+    d = Daemon(cfg, bus, duration=1.5, realtime=False, clock=fc.clock, sleep=fc.sleep, sinks=[rec])
+    bus.daemon = d
+    rig.boot()
+    result = d.run()
+    return result, bus.sent, rec.rows
+
+
+@pytest.mark.parametrize("protocol", ["odrive", "cia402"])
+@pytest.mark.parametrize("mode", ["adaptive", "bouc-wen"])
+def test_prepare_sends_the_same_commands_bit_for_bit(protocol, mode):
+    on, sent_on, rows_on = run(True, 7, f"motor.protocol={protocol}", f"controller.mode={mode}")
+    off, sent_off, rows_off = run(False, 7, f"motor.protocol={protocol}", f"controller.mode={mode}")
+    assert on.exit_code == 0 and off.exit_code == 0, (on.fault, off.fault)
+    assert on.running_ticks > 1000
+    # Every path was taken: most ticks used the step run ahead, some were computed at the deadline.
+    assert 0.5 * on.running_ticks < on.prepared_ticks < 0.95 * on.running_ticks, on.prepared_ticks
+    assert off.prepared_ticks == 0
+    assert sent_on == sent_off
+    assert rows_on == rows_off
+    stale = [r for r in rows_on if r[-2] & int(schema.Flag.STALE_JOINT)]
+    assert stale, "no tick saw stale feedback: the late arrivals did not happen"
