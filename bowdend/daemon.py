@@ -127,7 +127,8 @@ class Daemon:
         self._handlers = {Phase.STARTING: self._starting, Phase.ENABLING: self._enabling,
                           Phase.RUNNING: self._running, Phase.STOPPING: self._stopping}
         self.latest: schema.TickRecord | None = None
-        self._prep = None               # (tick, frames received, ctrl, out, cur): run ahead in the spin
+        self._prep = None               # (tick, frames received, ctrl, out, cur, token): run ahead in the spin
+        self._prepare_command = getattr(self.motor, "prepare_command", None)    # optional (drivers.base)
         self._prep_guard_ns = PREP_GUARD_NS
         self._checks = -1               # the tick whose RUNNING checks run after its send
         self.last_tick_ns = 0           # monotonic time the last tick finished (for health checks)
@@ -239,7 +240,8 @@ class Daemon:
 
     def _idle(self, tick: int, remaining_ns: int) -> None:
         """Spin-window work before ``tick``'s deadline: take the frames that are there and,
-        RUNNING, compute the step from them. The deadline uses it only if no frame came since."""
+        RUNNING, compute the step and build its frames from them. The deadline uses them only
+        if no frame came since."""
         for io in self.ios:
             io.drain(tick)
         prep = self._prep
@@ -247,18 +249,21 @@ class Daemon:
                 and (prep is None or prep[0] != tick or prep[1] != self._rx_total())):
             self._prep = None
             ctrl, out, cur = self._control(tick, self.encoder.samples != self._joint_seen)
-            self._prep = (tick, self._rx_total(), ctrl, out, cur)
+            token = self._prepare_command(out.command) if self._prepare_command is not None else None
+            self._prep = (tick, self._rx_total(), ctrl, out, cur, token)
 
     def _running(self, wake: Wake) -> tuple[float, int, list[can.Message]]:
         prep, self._prep = self._prep, None
         if prep is not None and prep[0] == wake.tick and prep[1] == self._rx_total():
-            self.ctrl, out, self._cur = prep[2], prep[3], prep[4]
+            self.ctrl, out, self._cur, token = prep[2], prep[3], prep[4], prep[5]
             self.result.prepared_ticks += 1
         else:
             self.ctrl, out, self._cur = self._control(wake.tick, self.joint_stale == 0)
+            token = None
         self.hold = out.command
         self._checks = wake.tick
-        return out.command, out.flags, self.motor.command_frames(out.command)
+        frames = self.motor.prepared_frames(token) if token is not None else self.motor.command_frames(out.command)
+        return out.command, out.flags, frames
 
     def _running_checks(self, wake: Wake) -> None:
         """After the command is out: what a RUNNING tick's result means for the next one

@@ -75,6 +75,15 @@ class MotorDrive(Protocol):
         (for the bus-load check at start-up)."""
         ...
 
+    # Optional, for loop.prepare (the frames built in the spin before the deadline):
+    #   prepare_command(position, velocity=0.0) -> token | None
+    #       builds what command_frames(position) would return without changing the adapter;
+    #       None when it cannot (the loop then calls command_frames at the deadline);
+    #   prepared_frames(token) -> list[can.Message]
+    #       at the deadline, instead of command_frames: the tick's bookkeeping, and the
+    #       same frames and state command_frames(position) would have given.
+    # A token is only used if no frame reached on_frame since it was built.
+
 
 class JointEncoder(Protocol):
     """Built as cls(node_id, counts_per_rev, sign, offset_rad, settings, period_s=...).

@@ -598,6 +598,33 @@ class Cia402Drive:
         self.target = self._counts(position)
         return self._rpdo()
 
+    def prepare_command(self, position: float, velocity: float = 0.0) -> tuple | None:
+        """The RPDO of command_frames(position), built without touching the adapter: the
+        table step without its fault-reset edge (None then, and outside the PDO phase).
+        prepared_frames() does the tick's bookkeeping and returns what command_frames would."""
+        state = self.state
+        if self.phase is not Phase.PDO or state is None:
+            return None
+        counts = round((position - self.offset) / self.scale)
+        if not -2**31 <= counts < 2**31:
+            return None
+        enabling = self.want is Want.ENABLED and self._fault is None
+        cw = (ENABLE_TABLE if enabling else self._table)[state]
+        if cw == RESET:
+            return None
+        return counts, cw, self._fault, encode_rpdo(self.rpdo_id, cw, counts)
+
+    def prepared_frames(self, prepared: tuple) -> list[can.Message]:
+        counts, cw, fault, frame = prepared
+        hb = self._host_heartbeat() if self._host_hb_every else []
+        self._tick()
+        self.target = counts
+        if self._fault is not fault:     # this tick found the drive's heartbeat gone: the table changes
+            return hb + self._rpdo()
+        self._reset_ticks = 0
+        self.controlword = cw
+        return hb + [frame]
+
     def disable_frames(self) -> list[can.Message]:
         self.want = Want.DISABLED
         self.commanded_disable = True

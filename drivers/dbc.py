@@ -263,6 +263,18 @@ class DbcDrive:
     def command_frames(self, position: float, velocity: float = 0.0) -> list[can.Message]:
         return self._command(position)
 
+    def prepare_command(self, position: float, velocity: float = 0.0) -> list[can.Message] | None:
+        """command_frames(position) built ahead; None where encoding fails (command_frames faults)."""
+        values = dict(self._cmd_values)
+        values[self.s.command_signal] = (position - self.offset) / self.scale
+        try:
+            return [_frame(self.cmd, values)]
+        except Exception:  # noqa: BLE001 - cantools EncodeError: left to command_frames at the deadline
+            return None
+
+    def prepared_frames(self, prepared: list[can.Message]) -> list[can.Message]:
+        return prepared
+
     def disable_frames(self) -> list[can.Message]:
         if self._disabled_at is None:
             self._disabled_at = self.samples

@@ -316,6 +316,15 @@ class MitDrive:
         return [encode_command(self.node_id, self.lim, self._shaft(position), velocity * self.vel_scale,
                                self.s.kp, self.s.kd, 0.0)]
 
+    def prepare_command(self, position: float, velocity: float = 0.0) -> list[can.Message] | None:
+        """command_frames(position) built ahead; None where it would set a fault (out of range)."""
+        if self._exit_at is not None or abs((position - self.offset) / self.scale) > self.lim.p_max:
+            return None
+        return self.command_frames(position, velocity)
+
+    def prepared_frames(self, prepared: list[can.Message]) -> list[can.Message]:
+        return prepared
+
     def disable_frames(self) -> list[can.Message]:
         if self._exit_at is None:
             self._exit_at = self.samples

@@ -644,6 +644,16 @@ class OdriveDrive:
             frames += self._enable_step()
         return frames
 
+    def prepare_command(self, position: float, velocity: float = 0.0) -> list[can.Message] | None:
+        """command_frames(position) built ahead (the spin before the deadline): once closed
+        loop was requested it changes nothing, so the frames are the token."""
+        if not self._closed_loop_sent:
+            return None
+        return self.command_frames(position, velocity)
+
+    def prepared_frames(self, prepared: list[can.Message]) -> list[can.Message]:
+        return prepared
+
     def poll_frames(self) -> list[can.Message]:
         """Frames to send on a tick without a command (start-up, stopping)."""
         return [encode_get_encoder_estimates_request(self.node_id)] if self.rtr else []

@@ -2,11 +2,12 @@
 with the real Daemon, so the share of step_ns that is ours is known.
 
 The floor loop is the daemon's loop with everything of ours taken out: the same
-Ticker (sleep then spin), each tick it drains the bus without decoding, sends the
-very frames the daemon sends per tick (the protocol's command frame and the SYNC,
-as a RUNNING tick of the daemon sent them, reused), and then steps the same inline simulated rig. Its
-step_ns (wake → frames sent) is the floor no controller on this bus can go
-under. Rounds alternate floor and daemon runs of the same config, so the
+Ticker (sleep then spin), each tick it drains the bus without decoding (with
+``loop.prepare``, as the daemon does, in the spin and once more at the deadline),
+sends the very frames the daemon sends per tick (the protocol's command frame and
+the SYNC, as a RUNNING tick of the daemon sent them, reused), and then steps the
+same inline simulated rig. Its step_ns (wake → frames sent) is the floor no
+controller on this bus can go under. Rounds alternate floor and daemon runs of the same config, so the
 machine's load hits both; the table gives medians over rounds and the ratio.
 
     python -m tests.bench.bench_floor [--quick] [--seconds 8] [--rounds 3]
@@ -17,8 +18,9 @@ spin the last 200 µs); a value ≥ the period busy-waits the whole period, whic
 loop's caches warm (one core at 100 %: for a rig PC with an isolated core).
 
 Also prints the hot cost of the python-can calls a tick makes (timeit, back to
-back): VirtualBus.send (most of it the message's deepcopy), recv of a queued
-frame and of an empty queue.
+back): VirtualBus.send of a plain can.Message (most of it the message's deepcopy)
+and of a drivers.base.Frame (what bowdend sends: a cheap deepcopy), recv of a
+queued frame and of an empty queue.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ import timeit
 import can
 import numpy as np
 
-from bowdend.daemon import Daemon
+from bowdend.daemon import IDLE_GUARD_NS, Daemon
+from bowdend.drivers.base import Frame
 from bowdend.loop import Ticker
 
 from . import common
@@ -56,10 +59,15 @@ def floor_run(cfg, seconds: float, frames: list[can.Message]) -> dict:
     clock = time.monotonic_ns
     recv, send = bus.recv, bus.send
     la = common.loadavg()
+
+    def drain(tick: int, remaining_ns: int) -> None:
+        while recv(timeout=0) is not None:
+            pass
+    idle = drain if cfg.loop.prepare else None
     try:
         ticker.start()
         for i in range(n):
-            ticker.wait()
+            ticker.wait(idle, IDLE_GUARD_NS)
             woke = clock()
             while recv(timeout=0) is not None:
                 pass
@@ -104,12 +112,17 @@ def hot_costs() -> dict:
     ch = f"floor-hot-{os.getpid()}"
     a, b = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
     m = can.Message(arbitration_id=0x00C, data=bytes(8), is_extended_id=False)
+    f = Frame(arbitration_id=0x00C, data=bytes(8), is_extended_id=False)
     n = 20000
     try:
         out = {"send_us": timeit.timeit(lambda: a.send(m), number=n) / n * 1e6,
                "recv_queued_us": timeit.timeit(lambda: b.recv(timeout=0), number=n) / n * 1e6,
                "recv_empty_us": timeit.timeit(lambda: b.recv(timeout=0), number=n) / n * 1e6,
-               "deepcopy_us": timeit.timeit(lambda: copy.deepcopy(m), number=n) / n * 1e6}
+               "deepcopy_us": timeit.timeit(lambda: copy.deepcopy(m), number=n) / n * 1e6,
+               "send_frame_us": timeit.timeit(lambda: a.send(f), number=n) / n * 1e6,
+               "deepcopy_frame_us": timeit.timeit(lambda: copy.deepcopy(f), number=n) / n * 1e6}
+        while b.recv(timeout=0) is not None:
+            pass
     finally:
         a.shutdown()
         b.shutdown()
@@ -122,7 +135,8 @@ def run(quick: bool = False, seconds: float | None = None, rounds: int | None = 
     rounds = rounds or (1 if quick else 3)
     res: dict = {"seconds": seconds, "rounds": rounds, "hot": hot_costs(), "cases": {}}
     h = res["hot"]
-    log(f"  floor hot (back to back): VirtualBus.send {h['send_us']:.1f} us (deepcopy {h['deepcopy_us']:.1f}), "
+    log(f"  floor hot (back to back): VirtualBus.send can.Message {h['send_us']:.1f} us (deepcopy {h['deepcopy_us']:.1f}), "
+        f"Frame {h['send_frame_us']:.1f} us (deepcopy {h['deepcopy_frame_us']:.1f}), "
         f"recv queued {h['recv_queued_us']:.1f}, empty {h['recv_empty_us']:.1f} us")
     for proto, spin in itertools.product(protocols, spins):
         ov = PROTOCOL_OVERRIDES[proto] + ((f"loop.spin_us={spin}",) if spin is not None else ())
@@ -148,8 +162,9 @@ def run(quick: bool = False, seconds: float | None = None, rounds: int | None = 
 
 def rows(res: dict) -> list[dict]:
     h = res["hot"]
-    out = [{"bench": "floor", "what": "python-can virtual, hot: send (deepcopy) / recv queued / recv empty",
-            "value": f"{h['send_us']:.1f} ({h['deepcopy_us']:.1f}) / {h['recv_queued_us']:.1f} / {h['recv_empty_us']:.1f} us",
+    out = [{"bench": "floor", "what": "python-can virtual, hot: send can.Message (deepcopy) / send Frame (deepcopy) / recv queued / recv empty",
+            "value": f"{h['send_us']:.1f} ({h['deepcopy_us']:.1f}) / {h['send_frame_us']:.1f} ({h['deepcopy_frame_us']:.1f}) / "
+                     f"{h['recv_queued_us']:.1f} / {h['recv_empty_us']:.1f} us",
             "loadavg": common.loadavg()}]
     for proto, c in res["cases"].items():
         out.append({"bench": "floor", "what": f"{proto} 1 kHz step_ns p50/p99: bus floor | daemon+log | ours | ratio",
@@ -164,8 +179,9 @@ def rows(res: dict) -> list[dict]:
 def targets(res: dict) -> list[dict]:
     out = []
     for proto, c in res["cases"].items():
-        out.append({"target": f"{proto}: step_ns median <= 30 us would need the bus floor under it (and the daemon's: {c['daemon_p50_ns'] / 1e3:.1f} us)",
-                    "value": f"floor {c['floor_p50_ns'] / 1e3:.1f} us", "holds": c["floor_p50_ns"] <= 30_000})
+        out.append({"target": f"{proto}: step_ns incl. logging median <= 30 us, p99 <= 100 us (virtual bus, 1 kHz, bench_floor's daemon runs)",
+                    "value": f"{c['daemon_p50_ns'] / 1e3:.1f} / {c['daemon_p99_ns'] / 1e3:.1f} us (bus floor {c['floor_p50_ns'] / 1e3:.1f} us)",
+                    "holds": c["daemon_p50_ns"] <= 30_000 and c["daemon_p99_ns"] <= 100_000})
     return out
 
 

@@ -16,13 +16,14 @@ calls a tick makes and reports p50/p99 per segment:
     decode   the adapters' on_frame handlers (struct unpack, state update)
     drain    the rest of FrameIO.drain (loop, counters, routing)
     control  the phase handler minus encode (reference, ad.step, checks)
-    encode   motor.command_frames (struct pack + can.Message)
+    encode   motor.command_frames, or prepared_frames with loop.prepare (struct pack + Frame)
     send     FrameIO.send (bus.send of the command and the SYNC)
     other    the rest of step_ns (stale counters, stop check, SYNC append, poll_frames)
     record   after step_ns: flags, TickRecord, rings, counters (and the log write)
     write    TickLogWriter.write (the queue append)
-    prep     before the deadline, outside step_ns: the spin window's drains and the
-             controller step run ahead (loop.prepare), summed over the spin
+    prep     before the deadline, outside step_ns: the spin window's work (loop.prepare):
+             the drains that took frames and the controller step and frames built ahead
+             (the empty drains that fill the rest of the spin are not counted)
 
 The wrappers cost ~0.2 µs per wrapped call, so instrumented step_ns reads higher
 than the plain runs; segment shares are what they are for.
@@ -87,6 +88,8 @@ class TickProbe:
             io.drain = timed("drain", io.drain)
             io.send = timed("send", io.send)
         d.motor.command_frames = timed("encode", d.motor.command_frames)
+        if hasattr(d.motor, "prepared_frames"):
+            d.motor.prepared_frames = timed("encode", d.motor.prepared_frames)
         for ph, h in list(d._handlers.items()):
             d._handlers[ph] = timed("phase", h)
         self._write_wrapped = False
@@ -94,9 +97,11 @@ class TickProbe:
         orig_idle = d._idle
 
         def idle(*a):
+            rx, prep = d._rx_total(), d._prep
             t0 = perf()
             orig_idle(*a)
-            spin[0] += perf() - t0
+            if d._rx_total() != rx or d._prep is not prep:    # work, not an empty poll
+                spin[0] += perf() - t0
         d._idle = idle
         orig_tick = d._tick
         cols, keep = self.cols, self.keep

@@ -15,6 +15,7 @@ from bowdend.daemon import Daemon
 from bowdend.log import schema
 
 from .conftest import make_cfg
+from .test_protocols import MOTORS
 
 # Where in the period after its tick a reply lands (fraction of the period); the spin
 # window is the last 20 % (loop.spin_us 200 at 1 kHz).
@@ -111,21 +112,30 @@ def run(prepare: bool, seed: int, *overrides: str):
     rec = Records()
     d = Daemon(cfg, bus, duration=1.5, realtime=False, clock=fc.clock, sleep=fc.sleep, sinks=[rec])
     bus.daemon = d
+    used = [0]
+    built = d.motor.prepared_frames
+
+    def prepared_frames(token):
+        used[0] += 1
+        return built(token)
+    d.motor.prepared_frames = prepared_frames
     rig.boot()
     result = d.run()
+    result.frames_built_ahead = used[0]
     return result, bus.sent, rec.rows
 
 
-@pytest.mark.parametrize("protocol", ["odrive", "cia402"])
-@pytest.mark.parametrize("mode", ["adaptive", "bouc-wen"])
+@pytest.mark.parametrize("protocol,mode", [("odrive", "adaptive"), ("odrive", "bouc-wen"), ("cia402", "adaptive"),
+                                           ("cia402", "bouc-wen"), ("mit", "adaptive"), ("dbc", "adaptive")])
 def test_prepare_sends_the_same_commands_bit_for_bit(protocol, mode):
-    on, sent_on, rows_on = run(True, 7, f"motor.protocol={protocol}", f"controller.mode={mode}")
-    off, sent_off, rows_off = run(False, 7, f"motor.protocol={protocol}", f"controller.mode={mode}")
+    on, sent_on, rows_on = run(True, 7, *MOTORS[protocol], f"controller.mode={mode}")
+    off, sent_off, rows_off = run(False, 7, *MOTORS[protocol], f"controller.mode={mode}")
     assert on.exit_code == 0 and off.exit_code == 0, (on.fault, off.fault)
     assert on.running_ticks > 1000
     # Every path was taken: most ticks used the step run ahead, some were computed at the deadline.
     assert 0.5 * on.running_ticks < on.prepared_ticks < 0.95 * on.running_ticks, on.prepared_ticks
     assert off.prepared_ticks == 0
+    assert on.frames_built_ahead > 0.9 * on.prepared_ticks      # the drive's frames were built ahead too
     assert sent_on == sent_off
     assert rows_on == rows_off
     stale = [r for r in rows_on if r[-2] & int(schema.Flag.STALE_JOINT)]
