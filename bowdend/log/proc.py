@@ -33,7 +33,8 @@ import struct
 import subprocess
 import sys
 import threading
-from typing import Any
+import time
+from typing import Any, Callable
 
 from .. import child
 from . import schema
@@ -46,6 +47,9 @@ _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _TICK, _TENSION, _DROPPED = b"T", b"N", b"D"
 _TENSION_SIZE = 4 + schema.TENSION_DTYPE.itemsize
 _U64 = struct.Struct("<Q")
+# Benches only: a path where the child saves (start, end, finished_a_chunk) monotonic ns of
+# every batch its writer thread wrote, to line chunk flushes up with the loop's ticks.
+SPANS_ENV = "BOWDEND_BENCH_LOG_SPANS"
 
 
 class WriterError(OSError):
@@ -207,6 +211,28 @@ def _status(line: str | None) -> dict:
         return {"error": f"the log writer process said {line[:200]!r}"}
 
 
+def record_batch_spans() -> tuple[list[tuple[int, int, bool]], Callable[[], None]]:
+    """Wrap McapSink.write_iter in this process: the spans list it fills, and the undo.
+    For the benches (here and, via SPANS_ENV, in the writer process); nothing else calls it."""
+    from .sink import McapSink
+    spans: list[tuple[int, int, bool]] = []
+    orig, mono = McapSink.write_iter, time.monotonic_ns
+
+    def write_iter(sink, records):  # type: ignore[no-untyped-def]
+        c0 = sink.chunks
+        t0 = mono()
+        try:
+            return orig(sink, records)
+        finally:
+            spans.append((t0, mono(), sink.chunks != c0))
+
+    McapSink.write_iter = write_iter  # type: ignore[method-assign]
+
+    def undo() -> None:
+        McapSink.write_iter = orig  # type: ignore[method-assign]
+    return spans, undo
+
+
 # ------------------------------------------------------------------- the child
 
 def _say(out, **msg: Any) -> None:
@@ -218,6 +244,8 @@ def _child(stdin, out) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     args = json.loads(stdin.readline())
+    spans_path = os.environ.get(SPANS_ENV)
+    spans = record_batch_spans()[0] if spans_path else None
     try:
         w = TickLogWriter(**args, pace=False)
         w.start()
@@ -249,6 +277,9 @@ def _child(stdin, out) -> int:
             reported_error = True
             _say(out, error=repr(w.error))
     st = w.close()
+    if spans is not None:
+        with open(spans_path, "w") as f:
+            json.dump(spans, f)
     _say(out, paths=w.paths, removed=w.removed)
     if st.error is not None and not reported_error:
         _say(out, error=repr(st.error))

@@ -34,9 +34,10 @@ from tests.bench.bench_tick import BatchSpans, read_log, stall_stats
 META = {"config": "bench", "version": "bench"}
 
 
-def live(seconds: float, bus_kind: str = "null") -> dict:
-    # the flush-collision analysis times the writer's batches in this process: a writer thread
-    cfg = common.bench_cfg("log.writer=thread")
+def live(seconds: float, bus_kind: str = "null", writer: str = "thread") -> dict:
+    # the flush-collision analysis times the writer's batches (BatchSpans: in this process for
+    # the thread writer, in the writer process for the process writer)
+    cfg = common.bench_cfg(f"log.writer={writer}")
     tmp = common.tmpdir()
     path = os.path.join(tmp, "live.mcap")
     la = common.loadavg()
@@ -199,15 +200,17 @@ def run(quick: bool = False, seconds: float | None = None, runs: int | None = No
     common.quiet_events()
     seconds = seconds or (5.0 if quick else 20.0)
     runs = runs or (1 if quick else 3)
-    lv = []
+    lv, lvp = [], []
     for i in range(runs):
-        x = live(seconds)
-        lv.append(x)
-        c = x["stall"]["chunk"]
-        log(f"  logging live null+log {seconds:g} s run {i + 1}/{runs}: writer {x['writer_busy_us_per_tick']:.1f} us/tick, "
-            f"{c['batches']} chunk batches (max {c['batch_us_max']:.0f} us), collided ticks late max "
-            f"{c['late_us_max']:.0f} us step max {c['step_us_max']:.0f} us vs rest late max "
-            f"{x['stall']['rest']['late_us_max']:.0f} us step max {x['stall']['rest']['step_us_max']:.0f} us")
+        for w, acc in (("thread", lv), ("process", lvp)):
+            x = live(seconds, writer=w)
+            acc.append(x)
+            c = x["stall"]["chunk"]
+            log(f"  logging live null+log writer {w} {seconds:g} s run {i + 1}/{runs}: writer {x['writer_busy_us_per_tick']:.1f} us/tick, "
+                f"{c['batches']} chunk batches (max {c['batch_us_max']:.0f} us), worst late+step per chunk flush p90 "
+                f"{c['event_done_us_p90']:.0f} us; collided ticks late max {c['late_us_max']:.0f} us step max "
+                f"{c['step_us_max']:.0f} us vs rest late max {x['stall']['rest']['late_us_max']:.0f} us step max "
+                f"{x['stall']['rest']['step_us_max']:.0f} us")
     tl = tails(seconds, runs, log)
     recs = real_records(3.0 if quick else 10.0)
     tmp = common.tmpdir()
@@ -238,9 +241,15 @@ def run(quick: bool = False, seconds: float | None = None, runs: int | None = No
         "rest_done_us_p99": common.med(x["stall"]["rest"]["done_us_p99"] for x in lv),
         "rest_done_us_p999": common.med(x["stall"]["rest"]["done_us_p999"] for x in lv),
     }
+    med_p = {k: common.med(x["stall"][part][key] for x in lvp) for k, (part, key) in {
+        "chunk_event_done_us_p50": ("chunk", "event_done_us_p50"), "chunk_event_done_us_p90": ("chunk", "event_done_us_p90"),
+        "chunk_event_done_us_max": ("chunk", "event_done_us_max"), "chunk_batch_us_p50": ("chunk", "batch_us_p50"),
+        "batch_event_done_us_p50": ("batch", "event_done_us_p50"), "batch_event_done_us_p90": ("batch", "event_done_us_p90"),
+        "rest_done_us_p99": ("rest", "done_us_p99"), "rest_done_us_p999": ("rest", "done_us_p999")}.items()}
+    med_p["chunks"] = common.med(x["stall"]["chunk"]["batches"] for x in lvp)
     log("  logging layout (zstd B/tick): " + ", ".join(f"{k} {v:.1f}" for k, v in lay.items()))
-    return {"seconds": seconds, "runs": runs, "live": lv, "median": med, "bulk": bk, "bulk_records": len(recs),
-            "layout": lay, "tails": tl}
+    return {"seconds": seconds, "runs": runs, "live": lv, "median": med, "live_process": lvp, "median_process": med_p,
+            "bulk": bk, "bulk_records": len(recs), "layout": lay, "tails": tl}
 
 
 def rows(res: dict, embedded: dict | None = None) -> list[dict]:
@@ -268,6 +277,13 @@ def rows(res: dict, embedded: dict | None = None) -> list[dict]:
                   f"(flush batch p50 {m['chunk_batch_us_p50']:.0f} us); other batches p50 {m['batch_event_done_us_p50']:.0f} us "
                   f"(batch {m['batch_us_p50']:.0f} us); untouched ticks late+step p99/p99.9 "
                   f"{m['rest_done_us_p99']:.0f}/{m['rest_done_us_p999']:.0f} us", "loadavg": la},
+        {"bench": "logging", "what": "log.writer process (the default): chunk flush in the writer process vs loop (null bus): worst late+step per flush p50/p90/max",
+         "value": (lambda mp: f"{mp['chunk_event_done_us_p50']:.0f} / {mp['chunk_event_done_us_p90']:.0f} / "
+                              f"{mp['chunk_event_done_us_max']:.0f} us over {mp['chunks']:.0f} flushes per run "
+                              f"(flush p50 {mp['chunk_batch_us_p50']:.0f} us); other batches p50/p90 "
+                              f"{mp['batch_event_done_us_p50']:.0f}/{mp['batch_event_done_us_p90']:.0f} us; untouched ticks "
+                              f"late+step p99/p99.9 {mp['rest_done_us_p99']:.0f}/{mp['rest_done_us_p999']:.0f} us")(res["median_process"])
+         if "median_process" in res else "n/a", "loadavg": la},
         {"bench": "logging", "what": "chunk-flush collisions (null bus): wake late max / step max",
          "value": f"chunk batches (max {m['chunk_batch_us_max']:.0f} us long): late {m['chunk_late_us_max']:.0f} us, "
                   f"step {m['chunk_step_us_max']:.0f} us; other batches: late {m['batch_late_us_max']:.0f} us, step "
@@ -291,11 +307,18 @@ def targets(res: dict, embedded: dict | None = None) -> list[dict]:
     excess_step = m["chunk_step_us_max"] - m["rest_step_us_max"]
     tm = res["tails"]["median"]
     excess = tm["process"]["p999_us"] - tm["off"]["p999_us"]
-    out = [{"target": "logging stall <= 200 us (log.writer process, the default: p99.9 of late+step with the log minus without, null bus)",
+    out = []
+    if "median_process" in res:
+        mp = res["median_process"]
+        out.append({"target": "logging stall <= 200 us (log.writer process, the default: chunk flush in the writer process vs the loop, null bus: worst late+step of the ticks a flush touched, p90 over flushes)",
+                    "value": f"p50 {mp['chunk_event_done_us_p50']:.0f} us, p90 {mp['chunk_event_done_us_p90']:.0f} us, max "
+                             f"{mp['chunk_event_done_us_max']:.0f} us (untouched ticks late+step p99.9 {mp['rest_done_us_p999']:.0f} us)",
+                    "holds": mp["chunk_event_done_us_p90"] <= 200})
+    out += [{"target": "logging tail: p99.9 of late+step with the process writer minus without (null bus; noise-dominated on a shared VM)",
             "value": f"{excess:+.0f} us (p99.9 {tm['process']['p999_us']:.0f} vs {tm['off']['p999_us']:.0f} us; "
                      f"thread writer {tm['thread']['p999_us'] - tm['off']['p999_us']:+.0f} us)",
             "holds": excess <= 200}]
-    out += [{"target": "log.writer thread: stall <= 200 us (chunk flush, null bus: worst late+step of the ticks a flush touched, p90 over flushes)",
+    out += [{"target": "log.writer thread (not the default; for comparison): stall <= 200 us (chunk flush, null bus: worst late+step of the ticks a flush touched, p90 over flushes)",
             "value": f"p50 {m['chunk_event_done_us_p50']:.0f} us, p90 {m.get('chunk_event_done_us_p90', math.nan):.0f} us, "
                      f"max {m['chunk_event_done_us_max']:.0f} us (other batches p50 {m['batch_event_done_us_p50']:.0f} us, "
                      f"untouched ticks late+step p99.9 {m['rest_done_us_p999']:.0f} us); collided ticks "

@@ -51,7 +51,7 @@ import numpy as np
 
 from bowdend import config, runner
 from bowdend.daemon import Daemon
-from bowdend.log import schema
+from bowdend.log import proc, schema
 from bowdend.log import writer as writer_mod
 from tests.bench import common
 
@@ -315,39 +315,32 @@ def run_segments(quick: bool, seconds: float | None = None, runs: int | None = N
 # ------------------------------------------------------------------ the real thing
 
 
-def sink_class():
-    """The class whose write_iter runs on the writer thread (moved between modules)."""
-    cls = getattr(writer_mod, "McapSink", None) or getattr(writer_mod, "_McapSink", None)
-    if cls is None:
-        from bowdend.log import sink
-        cls = sink.McapSink
-    return cls
-
-
 class BatchSpans:
-    """(start, end, finished_a_chunk) monotonic ns of every writer-thread batch."""
+    """(start, end, finished_a_chunk) monotonic ns of every batch the log writer wrote, in
+    this process (``log.writer: thread``) and in the writer process (``log.writer: process``,
+    which saves them at its end when $BOWDEND_BENCH_LOG_SPANS names a file). Read
+    ``spans`` after the block, once the run closed its writer."""
 
     def __init__(self) -> None:
         self.spans: list[tuple[int, int, bool]] = []
-        self._cls = sink_class()
-        self._orig = self._cls.write_iter
 
     def __enter__(self):
-        spans, orig, mono = self.spans, self._orig, time.monotonic_ns
-
-        def write_iter(sink, records):
-            c0 = sink.chunks
-            t0 = mono()
-            try:
-                return orig(sink, records)
-            finally:
-                spans.append((t0, mono(), sink.chunks != c0))
-
-        self._cls.write_iter = write_iter
+        import tempfile
+        self._here, self._undo = proc.record_batch_spans()
+        fd, self._path = tempfile.mkstemp(prefix="bowdend-spans-", suffix=".json")
+        os.close(fd)
+        os.unlink(self._path)
+        os.environ[proc.SPANS_ENV] = self._path
         return self
 
     def __exit__(self, *exc):
-        self._cls.write_iter = self._orig
+        self._undo()
+        os.environ.pop(proc.SPANS_ENV, None)
+        self.spans = [tuple(x) for x in self._here]
+        if os.path.exists(self._path):
+            with open(self._path) as f:
+                self.spans += [tuple(x) for x in json.load(f)]
+            os.unlink(self._path)
 
 
 def read_log(path: str) -> np.ndarray:

@@ -122,3 +122,26 @@ def test_a_killed_parent_leaves_a_finished_file(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_the_benches_span_hook_records_the_childs_batches_and_chunk_flushes(tmp_path, monkeypatch):
+    from bowdend.log.proc import SPANS_ENV
+    spans_file = tmp_path / "spans.json"
+    monkeypatch.setenv(SPANS_ENV, str(spans_file))
+    w = ProcessLogWriter(tmp_path / "s.mcap", metadata={}, chunk_size=4096)   # small chunks: several flushes
+    t0 = time.monotonic_ns()
+    w.start()
+    for i in range(40 * BATCH):
+        w.write(rec(i))
+    assert w.close().error is None
+    import json
+    spans = json.loads(spans_file.read_text())
+    assert spans and all(t0 <= s <= e <= time.monotonic_ns() for s, e, _ in spans)   # this clock, in order
+    assert any(c for _, _, c in spans)                                         # chunk flushes flagged
+    monkeypatch.delenv(SPANS_ENV)
+    w2 = ProcessLogWriter(tmp_path / "t.mcap", metadata={})
+    spans_file.unlink()
+    w2.start()
+    w2.write(rec(0))
+    w2.close()
+    assert not spans_file.exists()                                           # off unless asked for
