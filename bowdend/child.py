@@ -8,14 +8,34 @@ never outlive the daemon with a half-open pipe.
 
 from __future__ import annotations
 
+import os
 import select
 import subprocess
 import sys
 
 
+
 def spawn(module: str, *args: str) -> subprocess.Popen:
     """``python -m module args…`` with stdin and stdout piped (bytes)."""
     return subprocess.Popen([sys.executable, "-m", module, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+
+def lower_priority(policy: str = "idle") -> bool:
+    """Called by a helper process first thing. ``idle``: SCHED_IDLE (unprivileged), so the
+    helper only ever runs on CPU time nobody else wants. Why: the kernel tends to wake a
+    pipe's reader on the writer's CPU, so the log writer's ~1 ms zstd chunk flush sat on
+    the loop thread's CPU when the loop's sleep ended, and a normal or nice +10 batch
+    helper was not preempted at once: the ticks a flush touched were up to ~0.5-1 ms late
+    (bench_logging, p90 over flushes 637 µs; nice +10 SCHED_BATCH 479 µs; SCHED_IDLE 9 µs).
+    A helper of a SCHED_FIFO daemon leaves real-time scheduling here too. ``normal``:
+    leave it as started. Returns whether the policy was changed."""
+    if policy != "idle":
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return True
+    except (AttributeError, OSError):      # not Linux
+        return False
 
 
 def first_line(proc: subprocess.Popen, timeout: float) -> str | None:

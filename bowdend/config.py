@@ -200,6 +200,9 @@ class LogConfig:
     # process: the MCAP writer runs in a child process (its Python work off the loop's GIL,
     # and it finishes the file if the daemon is killed); thread: in this process.
     writer: str = field(default="process", metadata=_check(choices=("process", "thread")))
+    # idle: the writer process runs SCHED_IDLE, on CPU time nobody else wants (a chunk flush
+    # never delays the loop); normal: as the daemon (a saturated machine still lets it write).
+    writer_sched: str = field(default="idle", metadata=_check(choices=("idle", "normal")))
 
 
 @dataclass(frozen=True)

@@ -419,7 +419,8 @@ class Daemon:
         if self.log_path is not None:
             lc = self.cfg.log
             cls = ProcessLogWriter if lc.writer == "process" else TickLogWriter
-            self.writer = cls(str(self.log_path), metadata=log_metadata(self.cfg, self.controller),
+            extra = {"sched": lc.writer_sched} if lc.writer == "process" else {}
+            self.writer = cls(str(self.log_path), metadata=log_metadata(self.cfg, self.controller), **extra,
                                         chunk_size=lc.chunk_kib * 1024, compression=lc.compression,
                                         max_chunk_age_s=lc.max_loss_s / 2, rotate_bytes=int(lc.rotate_mb * 2**20),
                                         rotate_s=lc.rotate_s, keep_bytes=int(lc.keep_mb * 2**20),

@@ -20,6 +20,7 @@ import argparse
 import struct
 import sys
 
+from . import child
 from .log import schema
 
 HEADER = struct.Struct("<Iq")
@@ -83,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", default="bowdend")
     ap.add_argument("--backlog", type=int, default=128)
     args = ap.parse_args(argv)
+    child.lower_priority()
     return serve(args.host, args.port, args.name, args.backlog, sys.stdin.buffer, sys.stdout)
 
 

@@ -61,13 +61,14 @@ class ProcessLogWriter:
     child process. ``write`` is for the loop thread only."""
 
     def __init__(self, path: str | os.PathLike[str], *, metadata: dict[str, str], max_queue: int = 32768,
-                 **writer_kwargs: Any) -> None:
+                 sched: str = "idle", **writer_kwargs: Any) -> None:
         self.path = os.fspath(path)
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
         self.tension = bool(writer_kwargs.get("tension", False))
         self.max_queue = max_queue
-        self._args = {"path": self.path, "metadata": metadata, "max_queue": max_queue, **writer_kwargs}
+        # sched: the child's scheduling (log.writer_sched, bowdend.child.lower_priority)
+        self._args = {"path": self.path, "metadata": metadata, "max_queue": max_queue, "sched": sched, **writer_kwargs}
         self._proc: subprocess.Popen | None = None
         self._fd: int | None = None
         self._pending = bytearray()
@@ -244,6 +245,7 @@ def _child(stdin, out) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     args = json.loads(stdin.readline())
+    child.lower_priority(args.pop("sched", "idle"))
     spans_path = os.environ.get(SPANS_ENV)
     spans = record_batch_spans()[0] if spans_path else None
     try:

@@ -34,10 +34,10 @@ from tests.bench.bench_tick import BatchSpans, read_log, stall_stats
 META = {"config": "bench", "version": "bench"}
 
 
-def live(seconds: float, bus_kind: str = "null", writer: str = "thread") -> dict:
+def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str) -> dict:
     # the flush-collision analysis times the writer's batches (BatchSpans: in this process for
     # the thread writer, in the writer process for the process writer)
-    cfg = common.bench_cfg(f"log.writer={writer}")
+    cfg = common.bench_cfg(f"log.writer={writer}", *overrides)
     tmp = common.tmpdir()
     path = os.path.join(tmp, "live.mcap")
     la = common.loadavg()
@@ -71,6 +71,29 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread") -> dict
 
 
 WRITERS = ("off", "thread", "process")
+
+
+def sched_ab(seconds: float, runs: int, log=print) -> dict:
+    """log.writer_sched idle (the default) vs normal, interleaved: the worst late+step of the
+    ticks each chunk flush of the writer process touched, and the untouched ticks."""
+    out: dict = {"idle": [], "normal": []}
+    for i in range(runs):
+        for sched in ("idle", "normal"):
+            x = live(seconds, "null", "process", f"log.writer_sched={sched}")
+            c, rest = x["stall"]["chunk"], x["stall"]["rest"]
+            out[sched].append({"p50_us": c["event_done_us_p50"], "p90_us": c["event_done_us_p90"],
+                               "max_us": c["event_done_us_max"], "flushes": c["batches"],
+                               "rest_p99_us": rest["done_us_p99"], "rest_p999_us": rest["done_us_p999"],
+                               "loadavg": x["loadavg"]})
+            log(f"  writer_sched {sched} run {i + 1}/{runs}: worst late+step per chunk flush p50/p90/max "
+                f"{c['event_done_us_p50']:.0f}/{c['event_done_us_p90']:.0f}/{c['event_done_us_max']:.0f} us; "
+                f"untouched ticks p99/p99.9 {rest['done_us_p99']:.0f}/{rest['done_us_p999']:.0f} us")
+    med = {k: {f: common.med(r[f] for r in v) for f in ("p50_us", "p90_us", "max_us", "rest_p99_us", "rest_p999_us")}
+           for k, v in out.items()}
+    for k, m in med.items():
+        log(f"  writer_sched {k} (median of {runs}): per chunk flush p50/p90/max {m['p50_us']:.0f}/{m['p90_us']:.0f}/"
+            f"{m['max_us']:.0f} us; untouched p99/p99.9 {m['rest_p99_us']:.0f}/{m['rest_p999_us']:.0f} us")
+    return {"runs": out, "median": med, "seconds": seconds}
 
 
 def tail_run(seconds: float, writer: str, priority: int | None = None) -> dict:
@@ -339,8 +362,17 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int)
     ap.add_argument("--json")
     ap.add_argument("--tails-only", action="store_true", help="only the off/thread/process tail comparison")
+    ap.add_argument("--sched-ab", action="store_true", help="only log.writer_sched idle vs normal (chunk-flush collisions)")
     ap.add_argument("--priority", type=int, help="with --tails-only: the loop at SCHED_FIFO this priority")
     args = ap.parse_args(argv)
+    if args.sched_ab:
+        common.quiet_events()
+        res = sched_ab(args.seconds or 15.0, args.runs or 3)
+        if args.json:
+            import json
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=1, default=float)
+        return 0
     if args.tails_only:
         common.quiet_events()
         res = tails(args.seconds or 20.0, args.runs or 3, priority=args.priority)

@@ -13,6 +13,8 @@ the machine's noise hits every loop alike and cancels in the per-round ratio:
   real-time set-up: switch interval, GC frozen and off).
 - ``daemon`` (optional): the real Daemon ticking against the simulated rig on a
   virtual bus, no log; its Ticker's wakes recorded from the outside.
+- ``daemon_noprep`` (with ``--prepare-ab``): the same with ``loop.prepare: false``, to see
+  whether the spin's work changes lateness or misses.
 
 Ratios Python/C are per round (the C segment run next to it), floored at 1 µs of
 lateness and one missed deadline per segment on both sides, then the median of
@@ -23,7 +25,7 @@ VM: counted separately (count, total) and left out of the percentiles, max and
 missed share.
 
     python -m tests.bench.bench_timing [--quick] [--rates 1000,2000,5000]
-        [--seconds 4] [--rounds 5] [--no-daemon] [--fifo 50] [--json out.json]
+        [--seconds 4] [--rounds 5] [--no-daemon] [--prepare-ab] [--fifo 50] [--json out.json]
 """
 
 from __future__ import annotations
@@ -141,10 +143,10 @@ def child_ticker(rate: int, seconds: float, fifo: int | None) -> bytes:
     return np.stack([late, skipped], axis=1).tobytes()
 
 
-def child_daemon(rate: int, seconds: float, fifo: int | None) -> bytes:
+def child_daemon(rate: int, seconds: float, fifo: int | None, prepare: bool = True) -> bytes:
     from bowdend.daemon import Daemon
     common.quiet_events()
-    ov = [f"loop.priority={fifo}"] if fifo else []
+    ov = ([f"loop.priority={fifo}"] if fifo else []) + ([] if prepare else ["loop.prepare=false"])
     cfg = common.bench_cfg(*ov, rate_hz=rate)
     bus, rig_bus, rig = common.open_rig(cfg)
     try:
@@ -163,10 +165,10 @@ def child_daemon(rate: int, seconds: float, fifo: int | None) -> bytes:
 
 
 def run(quick: bool = False, rates=RATES, seconds: float | None = None, rounds: int | None = None,
-        daemon: bool = True, fifo: int | None = None, log=print) -> dict:
+        daemon: bool = True, fifo: int | None = None, log=print, prepare_ab: bool = False) -> dict:
     seconds = seconds or (1.5 if quick else 4.0)
     rounds = rounds or (2 if quick else 5)
-    kinds = ["c", "ticker"] + (["daemon"] if daemon else [])
+    kinds = ["c", "ticker"] + (["daemon"] if daemon else []) + (["daemon_noprep"] if daemon and prepare_ab else [])
     out: dict = {"seconds_per_segment": seconds, "rounds": rounds, "spin_us": SPIN_US,
                  "pause_threshold_ms": common.PAUSE_NS / 1e6, "fifo": fifo, "rates": {}}
     with tempfile.TemporaryDirectory() as tmp:
@@ -220,7 +222,7 @@ def rows(res: dict) -> list[dict]:
     out = []
     tag = f" SCHED_FIFO {res['fifo']}" if res.get("fifo") else ""
     for rate, r in res["rates"].items():
-        for k in ("c", "ticker", "daemon"):
+        for k in ("c", "ticker", "daemon", "daemon_noprep"):
             if k not in r:
                 continue
             m = r[k]["median_of_rounds"]
@@ -242,7 +244,7 @@ def targets(res: dict) -> list[dict]:
         return []
     out = []
     tag = f" (SCHED_FIFO {res['fifo']})" if res.get("fifo") else ""
-    for k in ("ticker", "daemon"):
+    for k in ("ticker", "daemon", "daemon_noprep"):
         if k not in r:
             continue
         py, c = r[k]["median_of_rounds"], r["c"]["median_of_rounds"]
@@ -266,17 +268,20 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float)
     ap.add_argument("--rounds", type=int)
     ap.add_argument("--no-daemon", action="store_true")
+    ap.add_argument("--prepare-ab", action="store_true", help="also the daemon with loop.prepare: false")
     ap.add_argument("--fifo", type=int, help="SCHED_FIFO priority for every loop (root)")
     ap.add_argument("--json")
-    ap.add_argument("--child", choices=("ticker", "daemon"), help=argparse.SUPPRESS)
+    ap.add_argument("--child", choices=("ticker", "daemon", "daemon_noprep"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     rates = [int(x) for x in args.rates.split(",")]
     if args.child:
-        fn = child_ticker if args.child == "ticker" else child_daemon
-        data = fn(rates[0], args.seconds, args.fifo)
+        if args.child == "ticker":
+            data = child_ticker(rates[0], args.seconds, args.fifo)
+        else:
+            data = child_daemon(rates[0], args.seconds, args.fifo, prepare=args.child == "daemon")
         sys.stdout.buffer.write(data)
         return 0
-    res = run(args.quick, rates, args.seconds, args.rounds, not args.no_daemon, args.fifo)
+    res = run(args.quick, rates, args.seconds, args.rounds, not args.no_daemon, args.fifo, prepare_ab=args.prepare_ab)
     common.report(res, rows(res), targets(res), args.json)
     return 0
 

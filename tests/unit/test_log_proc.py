@@ -145,3 +145,14 @@ def test_the_benches_span_hook_records_the_childs_batches_and_chunk_flushes(tmp_
     w2.write(rec(0))
     w2.close()
     assert not spans_file.exists()                                           # off unless asked for
+
+
+def test_the_writer_process_runs_sched_idle_unless_told_normal(tmp_path):
+    """log.writer_sched: idle (the default) so a chunk flush never holds the loop's CPU."""
+    for sched, policy in (("idle", os.SCHED_IDLE), ("normal", os.sched_getscheduler(0))):
+        w = ProcessLogWriter(tmp_path / f"{sched}.mcap", metadata={}, sched=sched)
+        w.start()                               # returns once the child said "started": policy set
+        try:
+            assert os.sched_getscheduler(w._proc.pid) == policy
+        finally:
+            w.close()
