@@ -26,6 +26,59 @@ def make_cfg(*overrides: str):
     return config.override(cfg, [f"can.channel={ch}", "loop.priority=null", *overrides])
 
 
+class LockstepBus:
+    """The daemon's bus of a lockstep run: each frame sent is handled by the simulated rig
+    at once (``rig``, set after building it on ``RigSide(this)``); what the rig sends back
+    goes through ``deliver`` and waits in ``rx`` for the daemon's drain."""
+
+    def __init__(self) -> None:
+        import collections
+        self.rx: collections.deque = collections.deque()
+        self.rig = None
+
+    def send(self, msg, timeout=None) -> None:
+        self.rig.handle(msg, self.rig.bus)
+
+    def deliver(self, msg) -> None:
+        self.rx.append(msg)
+
+    def recv(self, timeout=None):
+        return self.rx.popleft() if self.rx else None
+
+    def set_filters(self, filters=None) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
+class RigSide:
+    """The simulated rig's bus of a lockstep run."""
+
+    def __init__(self, peer: LockstepBus) -> None:
+        self.peer = peer
+
+    def send(self, msg, timeout=None) -> None:
+        self.peer.deliver(msg)
+
+    def shutdown(self) -> None:
+        pass
+
+
+class FakeClock:
+    """1 µs per read (so the ticker's spin ends); sleep jumps ahead."""
+
+    def __init__(self) -> None:
+        self.now = 10**9
+
+    def clock(self) -> int:
+        self.now += 1000
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += int(s * 1e9)
+
+
 def run_with_rig(cfg, duration, log_path=None, during=None, before=None, faults=None, sinks=None):
     """Run the daemon against the simulated rig in this process; `during(daemon, rig)`
     runs in a thread once the loop is tracking (for fault injection)."""

@@ -5,7 +5,6 @@ deadline), must give the same commands bit for bit with prepare on and off."""
 
 from __future__ import annotations
 
-import collections
 import random
 
 import pytest
@@ -14,7 +13,7 @@ from bowdend import build
 from bowdend.daemon import Daemon
 from bowdend.log import schema
 
-from .conftest import make_cfg
+from .conftest import FakeClock, LockstepBus, RigSide, make_cfg
 from .test_protocols import MOTORS
 
 # Where in the period after its tick a reply lands (fraction of the period); the spin
@@ -26,27 +25,13 @@ ARRIVALS = ((0.05, 0.5),    # long before the spin: the step is run ahead on it
             (1.3, 0.1))     # after the next deadline: that tick sees stale feedback
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 10**9
-
-    def clock(self) -> int:
-        self.now += 1000                 # 1 µs per read
-        return self.now
-
-    def sleep(self, s: float) -> None:
-        self.now += int(s * 1e9)
-
-
-class DelayedBus:
-    """The daemon's bus: every frame it sends is handled by the rig at once; the rig's
-    replies are released to the daemon at a seeded point of the period (FIFO)."""
+class DelayedBus(LockstepBus):
+    """A lockstep bus whose rig replies reach the daemon at a seeded point of the period (FIFO)."""
 
     def __init__(self, fc: FakeClock, seed: int) -> None:
+        super().__init__()
         self.fc = fc
         self.rng = random.Random(seed)
-        self.rx: collections.deque = collections.deque()
-        self.rig = None
         self.daemon: Daemon | None = None
         self.sent: list[tuple[int, bytes]] = []
         self._release = {}
@@ -64,7 +49,7 @@ class DelayedBus:
 
     def send(self, msg, timeout=None) -> None:
         self.sent.append((msg.arbitration_id, bytes(msg.data)))
-        self.rig.handle(msg, self.rig.bus)
+        super().send(msg)
 
     def deliver(self, msg) -> None:          # the rig's side
         tick = self.daemon.ticker.next_tick - 1
@@ -74,24 +59,6 @@ class DelayedBus:
         if self.rx and self.rx[0][0] <= self.fc.now:
             return self.rx.popleft()[1]
         return None
-
-    def set_filters(self, filters=None) -> None:
-        pass
-
-    def shutdown(self) -> None:
-        pass
-
-
-class _RigSide:
-    def __init__(self, peer: DelayedBus) -> None:
-        self.peer = peer
-
-    def send(self, msg, timeout=None) -> None:
-        self.peer.deliver(msg)
-
-    def shutdown(self) -> None:
-        pass
-
 
 class Records:
     def __init__(self) -> None:
@@ -107,7 +74,7 @@ def run(prepare: bool, seed: int, *overrides: str):
     cfg = make_cfg(f"loop.prepare={'true' if prepare else 'false'}", "safety.feedback_timeout=0.05", *overrides)
     fc = FakeClock()
     bus = DelayedBus(fc, seed)
-    rig = build.sim_rig(cfg, _RigSide(bus))
+    rig = build.sim_rig(cfg, RigSide(bus))
     bus.rig = rig
     rec = Records()
     d = Daemon(cfg, bus, duration=1.5, realtime=False, clock=fc.clock, sleep=fc.sleep, sinks=[rec])

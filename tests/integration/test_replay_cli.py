@@ -18,40 +18,9 @@ from bowdend.log.reader import read_ticks
 from bowdend.log.schema import FIELD_NAMES, Phase, TickRecord
 from bowdend.log.writer import write_log
 
-from .conftest import bowdend_cmd, make_cfg, run_with_rig
+from .conftest import FakeClock, LockstepBus, RigSide, bowdend_cmd, make_cfg, run_with_rig
 
 MODES = ("none", "fixed", "direct", "adaptive")
-
-
-class _DaemonSide:
-    """The daemon's bus of a lockstep run: each frame sent is handled by the rig at once."""
-
-    def __init__(self) -> None:
-        self.rx: collections.deque = collections.deque()
-        self.rig = None
-
-    def send(self, msg, timeout=None) -> None:
-        self.rig.handle(msg, self.rig.bus)
-
-    def recv(self, timeout=None):
-        return self.rx.popleft() if self.rx else None
-
-    def set_filters(self, filters=None) -> None:
-        pass
-
-    def shutdown(self) -> None:
-        pass
-
-
-class _RigSide:
-    def __init__(self, peer: _DaemonSide) -> None:
-        self.peer = peer
-
-    def send(self, msg, timeout=None) -> None:
-        self.peer.rx.append(msg)
-
-    def shutdown(self) -> None:
-        pass
 
 
 def run_lockstep(cfg, duration, log_path):
@@ -59,19 +28,12 @@ def run_lockstep(cfg, duration, log_path):
     and every sample is fresh, so the run is deterministic (and faster than real time)."""
     from bowdend import build
     from bowdend.daemon import Daemon
-    bus = _DaemonSide()
-    rig = build.sim_rig(cfg, _RigSide(bus))
+    bus = LockstepBus()
+    rig = build.sim_rig(cfg, RigSide(bus))
     bus.rig = rig
     rig.boot()
-    now = [10**9]
-
-    def clock() -> int:
-        now[0] += 1000                           # 1 µs per read: the ticker's spin ends
-        return now[0]
-
-    def sleep(s: float) -> None:
-        now[0] += int(s * 1e9)
-    d = Daemon(cfg, bus, duration=duration, log_path=log_path, realtime=False, clock=clock, sleep=sleep)
+    fc = FakeClock()
+    d = Daemon(cfg, bus, duration=duration, log_path=log_path, realtime=False, clock=fc.clock, sleep=fc.sleep)
     return d.run(), rig
 
 
