@@ -26,8 +26,9 @@ class Frame(can.Message):
     """The frames the driver layer builds: a ``can.Message`` whose deep copy is one
     constructor call. python-can's virtual bus deep-copies every frame it delivers, and
     ``Message.__deepcopy__`` (python-can 4.6) sends the data bytearray through ``copy``'s
-    generic reduce path: 6.2 µs a frame, 3.7 of them the bytearray; this copy costs ~1 µs
-    (``python -m tests.bench.bench_floor``). Anything that takes a ``can.Message`` takes it."""
+    generic reduce path: 4.8-6.2 µs a frame on our VM, 3.7 of them the bytearray; this copy
+    costs about a third of that, 1.8-2.2 µs (``python -m tests.bench.bench_floor`` prints both).
+    Anything that takes a ``can.Message`` takes it."""
 
     __slots__ = ()
 
