@@ -14,7 +14,6 @@ import subprocess
 import sys
 
 
-
 def spawn(module: str, *args: str) -> subprocess.Popen:
     """``python -m module args…`` with stdin and stdout piped (bytes)."""
     return subprocess.Popen([sys.executable, "-m", module, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE)

@@ -129,7 +129,6 @@ class Daemon:
         self.latest: schema.TickRecord | None = None
         self._prep = None               # (tick, frames received, ctrl, out, cur, token): run ahead in the spin
         self._prepare_command = getattr(self.motor, "prepare_command", None)    # optional (drivers.base)
-        self._prep_guard_ns = PREP_GUARD_NS
         self._checks = -1               # the tick whose RUNNING checks run after its send
         self.last_tick_ns = 0           # monotonic time the last tick finished (for health checks)
         self.started_ns = 0
@@ -225,15 +224,18 @@ class Daemon:
     def _control(self, tick: int, joint_fresh: bool):
         """The RUNNING tick's controller step for ``tick`` from what the adapters hold now.
         Reads daemon state, changes none: the spin before the deadline may run it ahead."""
-        T = self.period_ns / 1e9
-        t = (tick - self.run_tick0) * T
+        t = self._run_time_s(tick)
         ref, ref_v = self.reference.at(t)
-        tgt, tgt_v = self.reference.at(t + self.controller.delay_ticks * T)
+        tgt, tgt_v = self.reference.at(t + self.controller.delay_ticks * self.period_ns / 1e9)
         tension = self.tension.value if self.tension_used and self.tension.value is not None else 0.0
         ctrl, out = self.controller.step(self.params, self.ctrl,
                                          ad.ControllerInput(ref, tgt, tgt_v, self.encoder.position, joint_fresh,
                                                             tension))
         return ctrl, out, (ref, ref_v, tgt, tgt_v, out.error)
+
+    def _run_time_s(self, tick: int) -> float:
+        """Time since RUNNING began, on the tick grid (what the reference is sampled at)."""
+        return (tick - self.run_tick0) * (self.period_ns / 1e9)     # k·T: verify and what-if re-run this
 
     def _rx_total(self) -> int:
         return self.ios[0].received if len(self.ios) == 1 else sum(io.received for io in self.ios)
@@ -245,12 +247,14 @@ class Daemon:
         for io in self.ios:
             io.drain(tick)
         prep = self._prep
-        if (self.phase == Phase.RUNNING and self._stop_reason is None and remaining_ns > self._prep_guard_ns
-                and (prep is None or prep[0] != tick or prep[1] != self._rx_total())):
+        if self.phase != Phase.RUNNING or self._stop_reason is not None or remaining_ns <= PREP_GUARD_NS:
+            return
+        rx = self._rx_total()
+        if prep is None or prep[0] != tick or prep[1] != rx:
             self._prep = None
             ctrl, out, cur = self._control(tick, self.encoder.samples != self._joint_seen)
             token = self._prepare_command(out.command) if self._prepare_command is not None else None
-            self._prep = (tick, self._rx_total(), ctrl, out, cur, token)
+            self._prep = (tick, rx, ctrl, out, cur, token)
 
     def _running(self, wake: Wake) -> tuple[float, int, list[can.Message]]:
         prep, self._prep = self._prep, None
@@ -288,7 +292,7 @@ class Daemon:
             self._fault(f"joint feedback stale for {self.joint_stale} ticks (limit {self.stale_limit})")
         if self.tension_used and self.tension_stale >= self.stale_limit:
             self._fault(f"tension feedback stale for {self.tension_stale} ticks (limit {self.stale_limit})")
-        if self.duration is not None and (wake.tick - self.run_tick0) * self.period_ns / 1e9 >= self.duration:
+        if self.duration is not None and self._run_time_s(wake.tick) >= self.duration:
             self.request_stop("duration elapsed")
 
     def _stopping(self, wake: Wake) -> tuple[float, int, list[can.Message]]:
@@ -441,10 +445,9 @@ class Daemon:
         try:
             self.started_ns = self.clock()
             idle = self._idle if lp.prepare else None
-            guard = IDLE_GUARD_NS
             self.ticker.start()
             while self.phase != Phase.DONE:
-                self._tick(self.ticker.wait(idle, guard))
+                self._tick(self.ticker.wait(idle, IDLE_GUARD_NS))
         except BaseException as exc:
             # A bug or an interrupt inside the tick: make the drive safe before anything else.
             self.result.fault = self.result.fault or f"internal error: {exc!r}"

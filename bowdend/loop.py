@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import sys
@@ -85,10 +86,14 @@ PR_SET_TIMERSLACK = 29          # linux/prctl.h
 TIMER_SLACK_NS = 1000
 
 
+@functools.lru_cache(maxsize=1)
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
 def _prctl(option: int, value: int) -> int:
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        return libc.prctl(option, ctypes.c_ulong(value), 0, 0, 0)
+        return _libc().prctl(option, ctypes.c_ulong(value), 0, 0, 0)
     except (OSError, AttributeError):     # not Linux
         return -1
 
@@ -118,8 +123,7 @@ def setup_realtime(priority: int | None, cpus: tuple[int, ...] | None, lock_memo
         except (OSError, AttributeError) as exc:
             refused.append(f"SCHED_FIFO {priority}: {exc}")
     if lock_memory:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        if libc.mlockall(3) != 0:   # MCL_CURRENT | MCL_FUTURE
+        if _libc().mlockall(3) != 0:   # MCL_CURRENT | MCL_FUTURE
             refused.append(f"mlockall: {os.strerror(ctypes.get_errno())}")
         else:
             applied.append("mlockall")

@@ -189,9 +189,13 @@ class Tpdo:
     position: int
 
 
+def _fits_i32(value: int) -> bool:
+    return -2**31 <= value < 2**31
+
+
 def _i32(value: int, what: str) -> int:
     value = int(value)
-    if not -2**31 <= value < 2**31:
+    if not _fits_i32(value):
         raise ValueError(f"{what} {value} does not fit INTEGER32")
     return value
 
@@ -495,14 +499,17 @@ class Cia402Drive:
                 self._set_fault(f"cia402 node {self.node_id}: no heartbeat for {self._ticks_since_hb} ticks "
                                 f"(consumer time {self.s.heartbeat_timeout_ms} ms)")
 
+    def _table_entry(self, state: State) -> int:
+        """The table's controlword for ``state`` from what we want (RESET: the fault-reset edge)."""
+        enabling = self.want is Want.ENABLED and self._fault is None
+        return (ENABLE_TABLE if enabling else self._table)[state]
+
     def _controlword(self) -> int:
         """The table step: this tick's controlword from what we want and what the drive says."""
         state = self.state
         if state is None:
             return Cw.DISABLE_VOLTAGE
-        enabling = self.want is Want.ENABLED and self._fault is None
-        table = ENABLE_TABLE if enabling else self._table
-        cw = table[state]
+        cw = self._table_entry(state)
         if cw == RESET:
             return self._reset_edge()
         self._reset_ticks = 0
@@ -530,9 +537,12 @@ class Cia402Drive:
         self.controlword = self._controlword()
         return [encode_rpdo(self.rpdo_id, self.controlword, self.target)]
 
+    def _raw_counts(self, position: float) -> int:
+        return round((position - self.offset) / self.scale)
+
     def _counts(self, position: float) -> int:
-        counts = round((position - self.offset) / self.scale)
-        if not -2**31 <= counts < 2**31:
+        counts = self._raw_counts(position)
+        if not _fits_i32(counts):
             self._set_fault(f"cia402 node {self.node_id}: position {position} rad is outside INTEGER32 counts")
             return self.target if self.target is not None else 0
         return counts
@@ -605,11 +615,10 @@ class Cia402Drive:
         state = self.state
         if self.phase is not Phase.PDO or state is None:
             return None
-        counts = round((position - self.offset) / self.scale)
-        if not -2**31 <= counts < 2**31:
+        counts = self._raw_counts(position)
+        if not _fits_i32(counts):
             return None
-        enabling = self.want is Want.ENABLED and self._fault is None
-        cw = (ENABLE_TABLE if enabling else self._table)[state]
+        cw = self._table_entry(state)
         if cw == RESET:
             return None
         return counts, cw, self._fault, encode_rpdo(self.rpdo_id, cw, counts)

@@ -235,11 +235,15 @@ class DbcDrive:
     def poll_frames(self) -> list[can.Message]:
         return []
 
-    def _command(self, position: float) -> list[can.Message]:
+    def _encode_command(self, position: float) -> list[can.Message]:
+        """The command frame; raises cantools' EncodeError out of the signal's range."""
         values = dict(self._cmd_values)
         values[self.s.command_signal] = (position - self.offset) / self.scale
+        return [_frame(self.cmd, values)]
+
+    def _command(self, position: float) -> list[can.Message]:
         try:
-            return [_frame(self.cmd, values)]
+            return self._encode_command(position)
         except Exception as exc:  # noqa: BLE001 - cantools EncodeError: out of the signal's range
             if self._fault is None:
                 self._fault = f"dbc drive: cannot encode {self.cmd.name}: {exc}"
@@ -265,10 +269,8 @@ class DbcDrive:
 
     def prepare_command(self, position: float, velocity: float = 0.0) -> list[can.Message] | None:
         """command_frames(position) built ahead; None where encoding fails (command_frames faults)."""
-        values = dict(self._cmd_values)
-        values[self.s.command_signal] = (position - self.offset) / self.scale
         try:
-            return [_frame(self.cmd, values)]
+            return self._encode_command(position)
         except Exception:  # noqa: BLE001 - cantools EncodeError: left to command_frames at the deadline
             return None
 

@@ -278,8 +278,11 @@ class MitDrive:
             self.offset += joint_position - self.position
             self.position = joint_position
 
+    def _shaft_of(self, position: float) -> float:
+        return (position - self.offset) / self.scale
+
     def _shaft(self, position: float) -> float:
-        p = (position - self.offset) / self.scale
+        p = self._shaft_of(position)
         if abs(p) > self.lim.p_max and self._fault is None:
             self._fault = (f"mit drive {self.node_id}: command {p:.3f} rad is outside the packed range "
                            f"±{self.lim.p_max} rad")
@@ -318,7 +321,7 @@ class MitDrive:
 
     def prepare_command(self, position: float, velocity: float = 0.0) -> list[can.Message] | None:
         """command_frames(position) built ahead; None where it would set a fault (out of range)."""
-        if self._exit_at is not None or abs((position - self.offset) / self.scale) > self.lim.p_max:
+        if self._exit_at is not None or abs(self._shaft_of(position)) > self.lim.p_max:
             return None
         return self.command_frames(position, velocity)
 
