@@ -31,8 +31,7 @@ import tracemalloc
 
 import numpy as np
 
-from bowdend.log import schema
-from bowdend.log import writer as writer_mod
+from bowdend.log import proc, schema
 from bowdend.log.reader import read_ticks
 from bowdend.log.schema import FIELD_NAMES, TickRecord
 from bowdend.log.writer import TickLogWriter, write_log
@@ -261,27 +260,19 @@ def sim_loop(write, seconds: float, cols: dict[str, np.ndarray]):
 
 
 class BatchSpans:
-    """Records (start, end) monotonic ns of every writer-thread batch (encode + mcap)."""
-
-    def __init__(self) -> None:
-        self.spans: list[tuple[int, int]] = []
-        self._orig = writer_mod._McapSink.write_iter
+    """Records (start, end) monotonic ns of every writer-thread batch (encode + mcap), by
+    bowdend.log.proc.record_batch_spans (it wraps McapSink.write_iter in this process)."""
 
     def __enter__(self):
-        spans, orig, mono = self.spans, self._orig, time.monotonic_ns
-
-        def write_iter(sink, records):
-            t0 = mono()
-            try:
-                return orig(sink, records)
-            finally:
-                spans.append((t0, mono()))
-
-        writer_mod._McapSink.write_iter = write_iter
+        self._spans, self._undo = proc.record_batch_spans()
         return self
 
     def __exit__(self, *exc):
-        writer_mod._McapSink.write_iter = self._orig
+        self._undo()
+
+    @property
+    def spans(self) -> list[tuple[int, int]]:
+        return [(t0, t1) for t0, t1, _ in self._spans]
 
     def collided(self, deadlines: np.ndarray) -> np.ndarray:
         """Mask of the ticks whose deadline fell inside a writer batch (GIL held by it)."""
