@@ -26,8 +26,10 @@ def lower_priority(policy: str = "idle") -> bool:
     the loop thread's CPU when the loop's sleep ended, and a normal or nice +10 batch
     helper was not preempted at once: the ticks a flush touched were up to ~0.5-1 ms late
     (bench_logging, p90 over flushes 637 µs; nice +10 SCHED_BATCH 479 µs; SCHED_IDLE 9 µs).
-    A helper of a SCHED_FIFO daemon leaves real-time scheduling here too. ``normal``:
-    leave it as started. Returns whether the policy was changed."""
+    A loop at SCHED_FIFO preempts a normal helper anyway (p90 11 µs), and a SCHED_IDLE
+    helper falls behind on a saturated machine: the log writer uses it only when asked
+    (log.writer_sched: idle); the live server, whose frames may be dropped, always.
+    ``normal``: leave it as started. Returns whether the policy was changed."""
     if policy != "idle":
         return False
     try:

@@ -200,9 +200,11 @@ class LogConfig:
     # process: the MCAP writer runs in a child process (its Python work off the loop's GIL,
     # and it finishes the file if the daemon is killed); thread: in this process.
     writer: str = field(default="process", metadata=_check(choices=("process", "thread")))
-    # idle: the writer process runs SCHED_IDLE, on CPU time nobody else wants (a chunk flush
-    # never delays the loop); normal: as the daemon (a saturated machine still lets it write).
-    writer_sched: str = field(default="idle", metadata=_check(choices=("idle", "normal")))
+    # normal: the writer process is scheduled as the daemon (a SCHED_FIFO loop preempts it;
+    # it keeps up on a saturated machine, so a SIGKILL loses < 16 ticks); idle: SCHED_IDLE,
+    # so a chunk flush never delays a loop without real-time priority, but on a saturated
+    # machine it falls behind and a SIGKILL then loses what the daemon still held.
+    writer_sched: str = field(default="normal", metadata=_check(choices=("idle", "normal")))
 
 
 @dataclass(frozen=True)

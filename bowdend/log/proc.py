@@ -41,7 +41,7 @@ from . import schema
 from .writer import TickLogWriter, WriterStats
 
 BATCH = 16                       # records per pipe write: 16 x 113 B < PIPE_BUF (4096)
-PIPE_SIZE = 1 << 20              # ask for a 1 MiB pipe (~9 s at 1 kHz) where permitted
+PIPE_SIZE = 1 << 20              # ask for a 1 MiB pipe where permitted: 256 slots of one batch (~4 s at 1 kHz)
 START_TIMEOUT_S = 20.0
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _TICK, _TENSION, _DROPPED = b"T", b"N", b"D"
@@ -61,7 +61,7 @@ class ProcessLogWriter:
     child process. ``write`` is for the loop thread only."""
 
     def __init__(self, path: str | os.PathLike[str], *, metadata: dict[str, str], max_queue: int = 32768,
-                 sched: str = "idle", **writer_kwargs: Any) -> None:
+                 sched: str = "normal", **writer_kwargs: Any) -> None:
         self.path = os.fspath(path)
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
@@ -245,7 +245,7 @@ def _child(stdin, out) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     args = json.loads(stdin.readline())
-    child.lower_priority(args.pop("sched", "idle"))
+    child.lower_priority(args.pop("sched", "normal"))
     spans_path = os.environ.get(SPANS_ENV)
     spans = record_batch_spans()[0] if spans_path else None
     try:

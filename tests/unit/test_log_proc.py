@@ -147,10 +147,12 @@ def test_the_benches_span_hook_records_the_childs_batches_and_chunk_flushes(tmp_
     assert not spans_file.exists()                                           # off unless asked for
 
 
-def test_the_writer_process_runs_sched_idle_unless_told_normal(tmp_path):
-    """log.writer_sched: idle (the default) so a chunk flush never holds the loop's CPU."""
-    for sched, policy in (("idle", os.SCHED_IDLE), ("normal", os.sched_getscheduler(0))):
-        w = ProcessLogWriter(tmp_path / f"{sched}.mcap", metadata={}, sched=sched)
+def test_the_writer_process_runs_sched_idle_only_when_asked(tmp_path):
+    """log.writer_sched: normal (the default) keeps the daemon's scheduling; idle: SCHED_IDLE."""
+    for sched, policy in (("idle", os.SCHED_IDLE), ("normal", os.sched_getscheduler(0)),
+                          (None, os.sched_getscheduler(0))):
+        kw = {} if sched is None else {"sched": sched}
+        w = ProcessLogWriter(tmp_path / f"{sched}.mcap", metadata={}, **kw)
         w.start()                               # returns once the child said "started": policy set
         try:
             assert os.sched_getscheduler(w._proc.pid) == policy
