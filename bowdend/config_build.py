@@ -33,7 +33,9 @@ def _convert(tp: Any, value: Any, file: str, key: str) -> Any:
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
-        return _convert(inner[0], value, file, key)
+        if str in inner and isinstance(value, str):     # a word among numbers ("auto")
+            return value
+        return _convert(next((a for a in inner if a is not str), inner[0]), value, file, key)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(file, key, f"expected a mapping, got {type(value).__name__}")
@@ -75,8 +77,10 @@ def _range(meta: dict[str, Any], value: Any, file: str, key: str) -> None:
     if value is None:
         return
     choices = meta.get("choices")
-    if choices is not None and value not in choices:
+    if choices is not None and (isinstance(value, str) or meta.get("lo") is None) and value not in choices:
         raise ConfigError(file, key, f"{short(value)} is not one of {', '.join(map(str, choices))}")
+    if isinstance(value, str):
+        return
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None and (value <= lo if meta.get("lo_open") else value < lo):
         raise ConfigError(file, key, f"{value} must be {'>' if meta.get('lo_open') else '>='} {lo}")

@@ -132,7 +132,8 @@ class ControllerConfig:
     m_min: float = field(default=0.1, metadata=_check(0.0, None, lo_open=True))
     m_max: float = field(default=10.0, metadata=_check(0.0, None, lo_open=True))
     initial: InitialEstimates = InitialEstimates()
-    preview_s: float = field(default=0.0, metadata=_check(0.0, 1.0))   # the drive's position-loop lag
+    # the drive's position-loop lag, s; auto: estimated online from the motor encoder
+    preview_s: float | str = field(default="auto", metadata=_check(0.0, 1.0, choices=("auto",)))
     transport_ticks: int = field(default=2, metadata=_check(1, 100))   # command → measurement, in ticks
     rate_limit: float = field(default=10.0, metadata=_check(0.0, None, lo_open=True))  # rad/s at the joint
     tension_gain: float = field(default=0.0, metadata=_check(-1.0, 1.0))   # rad/N added to the command

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import NamedTuple
 
+from bowdend.control import lag as lagmod
 from bowdend.control.backlash import direct_switch, inverse, smooth_switch
 
 # Output flag bits, identical to bowdend.log.schema.Flag (kept literal here so the
@@ -29,6 +30,8 @@ PROJECTED = 1 << 4
 ADAPT_SKIPPED = 1 << 5
 LIMITED = 1 << 7        # command clamped into the motor position limits
 DIVERGED = 1 << 8       # the update was not finite: the last good estimates were kept
+MAX_HOLD_S = 0.3        # the crossing's hold assumed at most (Eqn 16)
+LAG_SMEAR = 1.75        # a first-order drive stretches the crossing by about this many time constants
 
 
 class Mode(str, Enum):
@@ -54,10 +57,27 @@ class ControllerParams:
     command_lo: float = -math.inf                  # motor position limits, joint-side rad
     command_hi: float = math.inf
     tension_gain: float = 0.0                      # rad/N: command += gain · tension (Jeong et al.)
+    # Added in #18; the defaults are the controller of older logs (they replay as they ran).
+    period_s: float = 0.0                          # loop period T (the horizon's seconds)
+    lag: lagmod.LagParams | None = None            # preview_s auto: D estimated online (Eqn 14)
+    transition: float = 0.0                        # ε: no update while ε < X_r < 1 − ε paired (Eqn 15)
+    lead_share: float = 0.0                        # the switch leads by this share of the crossing time (Eqn 16)
+    gamma_delay: float = 0.0                       # > 0: the gain is min(γ, gamma_delay/D) for the D in use
+    lag_ticks: float = 0.0                         # the drive-lag part of a fixed D (preview_s · rate)
 
     @property
     def adapts(self) -> bool:
         return self.mode in (Mode.ADAPTIVE, Mode.DIRECT)
+
+    @property
+    def paired(self) -> bool:
+        """Each regressor keeps the target it aimed at, and the update pairs by it (#18)."""
+        return self.lag is not None or self.transition > 0.0
+
+    @property
+    def ring(self) -> int:
+        """How many past regressors the state keeps: the longest delay the pairing can use."""
+        return max(self.delay_ticks, self.lag.max_ticks) if self.lag is not None else self.delay_ticks
 
 
 # State, input and output are made once per tick: NamedTuples, immutable like frozen
@@ -66,7 +86,10 @@ class ControllerState(NamedTuple):
     theta: tuple[float, float, float]
     command: float                                  # v sent at the previous tick
     side: float                                     # X_r of the previous tick
-    history: tuple[tuple[float, float, float], ...]  # ω of the last D commands, oldest first
+    # ω of the last D commands, oldest first; with params.paired each entry is
+    # (X_r, −v, X_l, target aimed at, ticks since the switch last moved)
+    history: tuple[tuple[float, ...], ...]
+    lag: lagmod.LagState | None = None              # the drive's lag estimate (params.lag)
 
 
 class ControllerInput(NamedTuple):
@@ -76,6 +99,9 @@ class ControllerInput(NamedTuple):
     joint: float            # θ(k), rad
     joint_fresh: bool       # a new joint sample arrived since the previous tick
     tension: float = 0.0    # cable tension, N (0 without a sensor)
+    motor: float = math.nan         # θ_m(k), aligned frame (the lag estimate's input)
+    motor_fresh: bool = False
+    switch_velocity: float = math.nan   # θ̇_d at the switch's horizon (NaN: target_velocity)
 
 
 class ControllerOutput(NamedTuple):
@@ -86,7 +112,42 @@ class ControllerOutput(NamedTuple):
 
 def initial_state(params: ControllerParams, motor_position: float) -> ControllerState:
     """Start from where the motor is, so enabling the drive moves nothing."""
-    return ControllerState(params.initial, motor_position, 0.5, ())
+    lag = lagmod.initial(params.lag) if params.lag is not None else None
+    return ControllerState(params.initial, motor_position, 0.5, (), lag)
+
+
+def delay(params: ControllerParams, state: ControllerState) -> float:
+    """The delay D in (fractional) ticks: estimated (Eqn 14) or fixed (Eqn 7)."""
+    if state.lag is not None:
+        return lagmod.delay_ticks(state.lag)
+    return float(params.delay_ticks)
+
+
+def lag_estimate(params: ControllerParams, state: ControllerState) -> tuple[float, int, float] | None:
+    """(τ̂ s, transport ticks, D ticks) of the online estimate (None: preview_s is fixed)."""
+    lag = state.lag
+    if lag is None:
+        return None
+    return lagmod.drive_lag_s(lag, params.period_s), lag.n, lagmod.delay_ticks(lag)
+
+
+def horizon(params: ControllerParams, state: ControllerState) -> tuple[float, float]:
+    """(preview, switch) in seconds after the tick's time: where the loop evaluates the target
+    (Eqn 8) and the velocity the side switch uses (Eqn 16). Known before the step: the loop
+    asks for them, evaluates the reference, then steps."""
+    d = delay(params, state)
+    preview = d * params.period_s
+    if params.lead_share <= 0.0 or not params.max_step < math.inf:
+        return preview, preview
+    # Eqn 16: a reversal reaches the motor after the transport ticks (a lag responds at once to a
+    # turn); the joint then holds for the crossing, ≈ the band at the rate limit plus the lag's
+    # smear; the switch leads so that a share of that hold falls before the reference turns.
+    transport = state.lag.n if state.lag is not None else params.delay_ticks - round(params.lag_ticks)
+    lag_s = (d - transport) * params.period_s
+    t1, t2, t3 = state.theta
+    crossing = (t1 - t3) / t2 / params.max_step * params.period_s      # (ĉ_r − ĉ_l) at the rate limit
+    hold = min(crossing + LAG_SMEAR * lag_s, MAX_HOLD_S)
+    return preview, transport * params.period_s + params.lead_share * hold
 
 
 def sigma(params: ControllerParams, norm: float) -> float:
@@ -99,12 +160,12 @@ def sigma(params: ControllerParams, norm: float) -> float:
 
 
 def adapt(params: ControllerParams, theta: tuple[float, float, float],
-          omega: tuple[float, float, float], error: float) -> tuple[tuple[float, float, float], bool]:
+          omega: tuple[float, ...], error: float, gamma: float | None = None) -> tuple[tuple[float, float, float], bool]:
     """Normalised gradient step with σ-modification, then projection (docs/control.md, Eqns 4-6).
-    Returns (Θ̂', projected)."""
+    ``omega``: the regressor (its first three entries). Returns (Θ̂', projected)."""
     t1, t2, t3 = theta
-    w1, w2, w3 = omega
-    g = params.gamma * error / (1.0 + w1 * w1 + w2 * w2 + w3 * w3)
+    w1, w2, w3 = omega[0], omega[1], omega[2]
+    g = (params.gamma if gamma is None else gamma) * error / (1.0 + w1 * w1 + w2 * w2 + w3 * w3)
     s = sigma(params, math.sqrt(t1 * t1 + t2 * t2 + t3 * t3))
     n1 = t1 - g * w1 - s * t1
     n2 = t2 - g * params.gamma_m * w2 - s * t2
@@ -130,8 +191,38 @@ def limit_command(previous: float, wanted: float, max_step: float, lo: float, hi
     return command, flags
 
 
+def _adapted(params: ControllerParams, theta: tuple[float, float, float], omega: tuple[float, ...],
+             error: float, gamma: float | None = None) -> tuple[tuple[float, float, float], int]:
+    """Eqns 4-6, keeping the last good Θ̂ when the result is not finite."""
+    new, projected = adapt(params, theta, omega, error, gamma)
+    if math.isfinite(new[0]) and math.isfinite(new[1]) and math.isfinite(new[2]):
+        return new, PROJECTED if projected else 0
+    return theta, DIVERGED
+
+
+def _command(params: ControllerParams, state: ControllerState, theta: tuple[float, float, float],
+             inp: ControllerInput, velocity: float) -> tuple[float, float, int]:
+    """(X_r, v, flags): Eqn 3 at the target with the switch at ``velocity``, then Eqns 9, 10."""
+    if params.mode is Mode.NONE:
+        x_r = 0.5
+        wanted = inp.target
+    else:
+        if params.mode is Mode.DIRECT:
+            x_r = direct_switch(velocity, state.side)
+        else:
+            x_r = smooth_switch(params.kappa, velocity)
+        wanted = inverse(theta, inp.target, x_r)
+    if params.tension_gain:
+        # Tension feedforward: the cable's stretch under load, added before the limits.
+        wanted += params.tension_gain * inp.tension
+    command, limited = limit_command(state.command, wanted, params.max_step, params.command_lo, params.command_hi)
+    return x_r, command, limited
+
+
 def step(params: ControllerParams, state: ControllerState,
          inp: ControllerInput) -> tuple[ControllerState, ControllerOutput]:
+    if params.paired:
+        return _step_paired(params, state, inp)
     error = inp.joint - inp.reference
     flags = 0
     theta = state.theta
@@ -139,33 +230,60 @@ def step(params: ControllerParams, state: ControllerState,
     adapts = params.adapts
     if adapts:
         if inp.joint_fresh and len(history) >= params.delay_ticks and math.isfinite(error):
-            new, projected = adapt(params, theta, history[0], error)
-            if math.isfinite(new[0]) and math.isfinite(new[1]) and math.isfinite(new[2]):
-                theta = new
-                if projected:
-                    flags |= PROJECTED
-            else:
-                flags |= DIVERGED
+            theta, bits = _adapted(params, theta, history[0], error)
+            flags |= bits
         else:
             flags |= ADAPT_SKIPPED
 
-    if params.mode is Mode.NONE:
-        x_r = 0.5
-        wanted = inp.target
-    else:
-        if params.mode is Mode.DIRECT:
-            x_r = direct_switch(inp.target_velocity, state.side)
-        else:
-            x_r = smooth_switch(params.kappa, inp.target_velocity)
-        wanted = inverse(theta, inp.target, x_r)
-    if params.tension_gain:
-        # Tension feedforward: the cable's stretch under load, added before the limits.
-        wanted += params.tension_gain * inp.tension
-
-    command, limited = limit_command(state.command, wanted, params.max_step, params.command_lo, params.command_hi)
+    x_r, command, limited = _command(params, state, theta, inp, inp.target_velocity)
     flags |= limited
 
     if adapts:
         history = history[1:] if len(history) >= params.delay_ticks else history
         history = history + ((x_r, -command, 1.0 - x_r),)
     return ControllerState(theta, command, x_r, history), ControllerOutput(command, error, flags)
+
+
+def _step_paired(params: ControllerParams, state: ControllerState,
+                 inp: ControllerInput) -> tuple[ControllerState, ControllerOutput]:
+    """The step of #18 (docs/control.md, Eqns 14-16): the lag estimated from the motor, each
+    error paired with the target its command aimed at, no update from a regressor whose
+    switch was moving (or whose command the limits cut) within the last D ticks."""
+    error = inp.joint - inp.reference
+    flags = 0
+    theta = state.theta
+    history = state.history
+    n = len(history)
+    lag = state.lag
+    lp = params.lag
+    if lag is not None and lp is not None:
+        if not inp.motor_fresh:
+            lag = lag._replace(x_prev=math.nan)
+        elif n >= lp.transports[-1]:
+            lag = lagmod.update(lp, lag, inp.motor, tuple(-history[-i][1] for i in range(1, lp.transports[-1] + 1)))
+        else:
+            lag = lag._replace(x_prev=inp.motor)
+        d_float = lagmod.delay_ticks(lag)
+    else:
+        d_float = float(params.delay_ticks)
+    d = max(1, round(d_float))
+    if params.adapts:
+        flags |= ADAPT_SKIPPED
+        if inp.joint_fresh and n >= d:
+            entry = history[n - d]
+            aimed = inp.joint - entry[3]
+            if math.isfinite(aimed) and (params.transition <= 0.0 or entry[4] >= d):
+                gamma = min(params.gamma, params.gamma_delay / d_float) if params.gamma_delay > 0.0 else None
+                theta, bits = _adapted(params, theta, entry, aimed, gamma)
+                flags = (flags & ~ADAPT_SKIPPED) | bits
+
+    velocity = inp.switch_velocity if inp.switch_velocity == inp.switch_velocity else inp.target_velocity
+    x_r, command, limited = _command(params, state, theta, inp, velocity)
+    flags |= limited
+
+    eps = params.transition
+    moving = limited or (eps > 0.0 and eps < x_r < 1.0 - eps)
+    settled = 0 if moving else (history[-1][4] + 1 if n else 0)
+    history = history[1:] if n >= params.ring else history
+    history = history + ((x_r, -command, 1.0 - x_r, inp.target, settled),)
+    return ControllerState(theta, command, x_r, history, lag), ControllerOutput(command, error, flags)

@@ -31,15 +31,22 @@ class Controller:
     estimates: Callable[[Any], tuple[float, ...]]     # (m, c_r, c_l)
     delay_ticks: int
     feedback: fbk.FeedbackParams = fbk.FeedbackParams()   # for the log's metadata
+    # (preview, switch) s ahead of the tick's time, before the step (adaptive.horizon); None:
+    # both delay_ticks periods
+    horizon: Callable[[Any], tuple[float, float]] | None = None
+    # the drive's lag estimate in the state: (τ̂ s, transport ticks, D ticks), None without one
+    lag: Callable[[Any], tuple[float, int, float] | None] | None = None
 
 
 def adaptive_family(params: ad.ControllerParams, feedback: fbk.FeedbackParams) -> Controller:
     if not feedback.active:   # exactly adaptive.step: bit-identical to logs without feedback
         return Controller(params.mode.value, params, ad.initial_state, ad.step,
-                          lambda s: tuple(Backlash.from_theta(s.theta)), params.delay_ticks)
+                          lambda s: tuple(Backlash.from_theta(s.theta)), params.delay_ticks,
+                          horizon=lambda s: ad.horizon(params, s), lag=lambda s: ad.lag_estimate(params, s))
     return Controller(params.mode.value, params, fbk.adaptive_initial_state,
                       lambda p, s, i: fbk.adaptive_step(p, feedback, s, i),
-                      lambda s: tuple(Backlash.from_theta(s.inner.theta)), params.delay_ticks, feedback)
+                      lambda s: tuple(Backlash.from_theta(s.inner.theta)), params.delay_ticks, feedback,
+                      horizon=lambda s: ad.horizon(params, s.inner), lag=lambda s: ad.lag_estimate(params, s.inner))
 
 
 def hysteresis(params: hy.HysteresisParams) -> Controller:

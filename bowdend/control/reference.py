@@ -94,12 +94,18 @@ class Timed:
         dh = w * w * (1.0 - 4.0 * u)
         return p + self.dp * g + self.dv * h, v + self.dp * dg + self.dv * dh
 
-    def step(self, tick: int, t_s: float, arrived: Any) -> tuple[tuple[float, float, float, float, int], None]:
+    def step(self, tick: int, t_s: float, arrived: Any,
+             preview_s: float | None = None) -> tuple[tuple[float, float, float, float, int], None]:
+        """``preview_s``: this tick's preview (the controller's estimate; None: the fixed one)."""
         at = self._at
         ref, ref_v = at(t_s)
-        tgt, tgt_v = at(t_s + self.preview_s)
+        tgt, tgt_v = at(t_s + (self.preview_s if preview_s is None else preview_s))
         flags = REF_BLEND if self.blend_s and t_s - self.t0 < self.blend_s else 0
         return (ref, ref_v, tgt, tgt_v, flags), None
+
+    def velocity_at(self, t_s: float) -> float:
+        """θ̇_d(t_s): the future is known, so the side switch may look further ahead than the target."""
+        return self._at(t_s)[1]
 
     def commit(self, token: Any, flags: int) -> None:
         pass

@@ -106,8 +106,10 @@ class SetpointStream:
         self.accepted = 0
 
     # --- one tick ---------------------------------------------------------------------------
-    def step(self, tick: int, t_s: float, arrived: Sequence[tuple[Any, int]]) -> tuple[Sample, _Next]:
-        """``arrived``: (setpoint, source id) pairs; a setpoint has seq, position, velocity, t."""
+    def step(self, tick: int, t_s: float, arrived: Sequence[tuple[Any, int]],
+             preview_s: float | None = None) -> tuple[Sample, _Next]:
+        """``arrived``: (setpoint, source id) pairs; a setpoint has seq, position, velocity, t.
+        ``preview_s`` is not used: a stream plays out with the delay it started with."""
         p = self.p
         points, prev = self.points, self.prev
         last_seq, last_arrival, base, offset = self.last_seq, self.last_arrival, self.base, self.offset
@@ -220,6 +222,10 @@ class SetpointStream:
 
     def ended(self, t_s: float) -> bool:
         return False
+
+    def velocity_at(self, t_s: float) -> float:
+        """A stream's future beyond its target is not known: NaN (the switch uses the target's)."""
+        return math.nan
 
     def counts(self) -> dict[str, int]:
         return {"setpoints": self.accepted, "gaps": self.gaps, "dropped": self.dropped,

@@ -49,6 +49,7 @@ class Step(NamedTuple):
     target_velocity: float
     ref_flags: int             # the reference source's tick flags (stale, clipped, blending)
     ref_token: Any             # what the source keeps of this tick (committed with the step)
+    switch_velocity: float = NAN   # θ̇_d at the side switch's horizon (NaN: the target's)
 
 
 class Prepared(NamedTuple):
@@ -68,6 +69,7 @@ class Axis:
         self.peak_velocity = build.peak_velocity(cfg, self.trajectory)
         self.controller = build.controller(cfg, self.peak_velocity)
         self.params = self.controller.params
+        self.lag_estimated = getattr(self.params, "lag", None) is not None   # preview_s auto
         self.initial_est = tuple(Backlash.from_theta(build.controller_params(cfg).initial))
         self.motor = build.motor(cfg)
         self.encoder = build.encoder(cfg)
@@ -235,24 +237,38 @@ class Axis:
         self.ctrl = self.controller.initial_state(self.params, self.hold)
 
     # --- tracking -------------------------------------------------------------------------
-    def control(self, tick: int, t_s: float, joint_fresh: bool) -> Step:
+    def control(self, tick: int, t_s: float, joint_fresh: bool, motor_fresh: bool) -> Step:
         """The controller step of ``tick`` (``t_s`` of the run) from what the adapters and the
         setpoints that came hold now. Changes nothing: the spin before the deadline may run it ahead."""
         # The reference depends on the tick and its setpoints only, not on the CAN frames: a
-        # step recomputed at the deadline because a frame came takes the spin's reference as is.
+        # step recomputed at the deadline because a frame came takes the spin's reference as is
+        # (the horizon comes from the state the previous tick left).
         key = (tick, len(self.pending))
         cached = self._ref_cache
         if cached is not None and cached[0] == key:
-            sample, token = cached[1], cached[2]
+            sample, token, switch_v = cached[1], cached[2], cached[3]
         else:
-            sample, token = self.source.step(tick, t_s, self.pending)
-            self._ref_cache = (key, sample, token)
+            preview, switch = self.horizon()
+            sample, token = self.source.step(tick, t_s, self.pending, preview)
+            switch_v = self.source.velocity_at(t_s + switch) if switch is not None else NAN
+            self._ref_cache = (key, sample, token, switch_v)
         ref, ref_v, tgt, tgt_v, rflags = sample
         tension = self.tension.value if self.tension_used and self.tension.value is not None else 0.0
+        motor = self.motor.position
         ctrl, out = self.controller.step(self.params, self.ctrl,
                                          ad.ControllerInput(ref, tgt, tgt_v, self.encoder.position, joint_fresh,
-                                                            tension))
-        return Step(ctrl, out, ref, ref_v, tgt, tgt_v, rflags, token)
+                                                            tension, NAN if motor is None else motor, motor_fresh,
+                                                            switch_v))
+        return Step(ctrl, out, ref, ref_v, tgt, tgt_v, rflags, token, switch_v)
+
+    def horizon(self) -> tuple[float | None, float | None]:
+        """(preview, switch) s ahead for this tick: the preview when it is estimated (None: the
+        source's fixed one), the side switch's when it leads the target (None: it does not)."""
+        hz = self.controller.horizon
+        if hz is None or self.ctrl is None:
+            return None, None
+        preview, switch = hz(self.ctrl)
+        return (preview if self.lag_estimated else None), (switch if switch != preview else None)
 
     def prepare(self, tick: int, rx: int, t_s: float) -> None:
         """In the spin: run ``tick``'s step ahead and build its frames (unless done for the
@@ -261,7 +277,8 @@ class Axis:
         rx += len(self.pending) << 32
         if prep is None or prep.tick != tick or prep.rx != rx:
             self.prep = None
-            step = self.control(tick, t_s, self.encoder.samples != self._joint_seen)
+            step = self.control(tick, t_s, self.encoder.samples != self._joint_seen,
+                                self.motor.samples != self._motor_seen)
             self.prep = Prepared(tick, rx, step, self.prepare_command(step.out.command))
 
     def track(self, tick: int, rx: int, t_s: float) -> tuple[list[can.Message], bool]:
@@ -272,7 +289,7 @@ class Axis:
         if prep is not None and prep.tick == tick and prep.rx == rx:
             step, token = prep.step, prep.token
         else:
-            step, token = self.control(tick, t_s, self.joint_stale == 0), None
+            step, token = self.control(tick, t_s, self.joint_stale == 0, self.motor_stale == 0), None
         frames = self.out.prepared_frames(token) if token is not None else self.out.command_frames(step.out.command)
         self.ctrl, self.step = step.ctrl, step
         self._last = self._uncommitted = step      # the source keeps it after the send (tracking_faults)
@@ -319,8 +336,10 @@ class Axis:
             self.trajectory = prepared.trajectory
             last = self.last_sample()
             if self.source is not None and last is not None:
+                preview = self.horizon()[0]       # the estimate in use now (None: fixed)
                 self.source, self.ref_offset = refsource.after_change(
-                    cfg, self.trajectory, last, list(self.targets), t_s, self.period_s, self.preview_s,
+                    cfg, self.trajectory, last, list(self.targets), t_s, self.period_s,
+                    self.preview_s if preview is None else preview,
                     self.controller.delay_ticks, self.ref_offset, old_kind)
                 self.source_event = refsource.stream_start(self.source)
         self.prep = self._ref_cache = None

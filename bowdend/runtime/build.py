@@ -19,6 +19,7 @@ from bowdend.control import adaptive as ad
 from bowdend.control import modes
 from bowdend.control.feedback import FeedbackParams
 from bowdend.control.hysteresis import HysteresisModel
+from bowdend.control.lag import LagParams
 from bowdend.control.backlash import Backlash
 from bowdend.control.reference import Reference
 from bowdend.control.setpoints import StreamParams
@@ -33,9 +34,28 @@ EXTRAPOLATE_S = 0.02              # how long a stream's newest setpoint is extra
 KAPPA_TIMES_PEAK_VELOCITY = 90.0   # docs/control.md, Eqn 3: κ·θ̇_max ≈ 60–120
 
 
+TRANSITION = 0.02     # docs/control.md, Eqn 15: no update while the paired switch is within ε of a side's 0/1
+LEAD_SHARE = 1 / 3    # docs/control.md, Eqn 16: a third of the crossing's hold before the reference turns
+
+
+def preview_auto(cfg: Config) -> bool:
+    return cfg.controller.preview_s == "auto"
+
+
 def delay_ticks(cfg: Config) -> int:
-    """D of docs/control.md, Eqn 7: the ticks between a command and the sample it shows in."""
-    return cfg.controller.transport_ticks + round(cfg.controller.preview_s * cfg.loop.rate_hz)
+    """D of docs/control.md, Eqn 7: the ticks between a command and the sample it shows in
+    (preview_s auto: the start value of the estimate, the transport ticks)."""
+    c = cfg.controller
+    preview = 0.0 if isinstance(c.preview_s, str) else c.preview_s
+    return c.transport_ticks + round(preview * cfg.loop.rate_hz)
+
+
+def lag_params(cfg: Config) -> LagParams | None:
+    """The online estimate of the drive's lag (docs/control.md, Eqn 14) when preview_s is auto."""
+    if not preview_auto(cfg):
+        return None
+    n = cfg.controller.transport_ticks
+    return LagParams(period_s=cfg.period_s, transports=tuple(range(1, max(4, n + 2) + 1)), initial_transport=n)
 
 
 def reference(cfg: Config, offset: float) -> Reference:
@@ -79,7 +99,9 @@ def stream_params(cfg: Config, preview_ticks: int, offset: float | None) -> Stre
 def controller_params(cfg: Config, peak: float | None = None) -> ad.ControllerParams:
     c = cfg.controller
     d = delay_ticks(cfg)
-    gamma = c.gamma if c.gamma is not None else min(0.5, 2.0 / d)   # a delayed gradient needs γ·D ≲ 2
+    lag = lag_params(cfg)
+    # a delayed gradient needs γ·D ≲ 2 (with preview_s auto the step applies it to the estimated D)
+    gamma = c.gamma if c.gamma is not None else (0.5 if lag is not None else min(0.5, 2.0 / d))
     sigma0 = c.sigma0 if c.sigma0 is not None else (1.0 - gamma) / 4.0
     initial = Backlash(c.initial.m, c.initial.c_r, c.initial.c_l).theta()
     m0 = c.M0 if c.M0 is not None else 2.0 * math.sqrt(sum(x * x for x in initial))
@@ -92,7 +114,9 @@ def controller_params(cfg: Config, peak: float | None = None) -> ad.ControllerPa
         max_step=c.rate_limit / cfg.loop.rate_hz,
         command_lo=cfg.safety.motor_limits[0] if cfg.safety.motor_limits else -math.inf,
         command_hi=cfg.safety.motor_limits[1] if cfg.safety.motor_limits else math.inf,
-        tension_gain=c.tension_gain)
+        tension_gain=c.tension_gain, period_s=cfg.period_s, lag=lag, transition=TRANSITION,
+        lead_share=LEAD_SHARE, gamma_delay=2.0 if c.gamma is None else 0.0,
+        lag_ticks=0.0 if lag is not None else float(c.preview_s) * cfg.loop.rate_hz)
 
 
 def feedback_params(cfg: Config) -> FeedbackParams:

@@ -1,0 +1,134 @@
+"""The drive's lag, estimated online from the commands sent and the motor encoder read back.
+
+Why: the preview of docs/control.md (Eqn 8) and the pairing of each error with the command
+that aimed at it (Eqn 4) need the delay D between a command and its effect. A user does not
+know their drive's position-loop lag, and with it wrong the lag's velocity-shaped error looks
+like backlash to the adaptive law. The command → motor-encoder path is observable every tick,
+so D is estimated while tracking (docs/control.md, "The drive's lag, found online", Eqn 14).
+
+Model, per candidate transport n (ticks between a command and the first sample it shows in):
+
+    x(k) − x(k−1) = β_n · (v(k−n) − x(k−1)) + r(k)           0 < β ≤ 1                 (14)
+
+a first-order drive, exactly discretised (β = 1 − e^(−T/τ)); β = 1 is an ideal drive. One
+scalar least-squares fit per n with exponential forgetting, so it follows a drive that
+changes and forgets the start; samples with a large residual r (a speed-saturated drive, a
+skipped deadline, a bad sample) are down-weighted (Huber weight with a winsorised scale),
+so they cannot drag the estimate. The n with the smallest residual wins. The delay the
+controller uses is the model's low-frequency (group) delay, D̂ = n + (1 − β)/β ticks, what a
+slowly varying command sees: x(t) ≈ v(t − D̂·T).
+
+Pure functions of (params, state, sample), like the controller step that carries the state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+HUBER = 3.0          # residuals beyond HUBER·scale get the weight HUBER·scale/|r|
+
+
+@dataclass(frozen=True, slots=True)
+class LagParams:
+    period_s: float
+    transports: tuple[int, ...] = (1, 2, 3, 4)    # candidate n, ticks
+    initial_transport: int = 2                    # used until the motion says otherwise
+    initial_lag_s: float = 0.0                    # the drive's lag assumed before the estimate
+    memory_s: float = 2.0                         # forgetting time constant of the fit
+    max_lag_s: float = 0.1                        # a position loop slower than this is not tracked
+    min_excitation: float = 1e-4                  # rad²: Σ w·φ² a fit needs before it is used
+
+    @property
+    def forget(self) -> float:
+        return 1.0 - self.period_s / self.memory_s
+
+    @property
+    def beta_min(self) -> float:
+        return -math.expm1(-self.period_s / self.max_lag_s)
+
+    @property
+    def max_ticks(self) -> int:
+        """The longest delay D̂ can reach, in whole ticks (the regressor ring's length)."""
+        return max(self.transports) + math.ceil(self.max_lag_s / self.period_s)
+
+
+class LagState(NamedTuple):
+    x_prev: float                      # the previous motor sample (NaN: none to pair with)
+    syy: float
+    spp: tuple[float, ...]             # per candidate: Σ w·φ²
+    spy: tuple[float, ...]             #                Σ w·φ·y
+    scale2: float                      # winsorised mean square of the residual
+    n: int                             # the chosen transport
+    beta: float                        # its β
+
+
+def beta_of_lag(lag_s: float, period_s: float) -> float:
+    return 1.0 if lag_s <= 0.0 else -math.expm1(-period_s / lag_s)
+
+
+def initial(params: LagParams) -> LagState:
+    z = (0.0,) * len(params.transports)
+    return LagState(math.nan, 0.0, z, z, 0.0, params.initial_transport,
+                    max(params.beta_min, beta_of_lag(params.initial_lag_s, params.period_s)))
+
+
+def delay_ticks(state: LagState) -> float:
+    """D̂ = n + (1 − β)/β: the delay of a slowly varying command, in (fractional) ticks."""
+    return state.n + (1.0 - state.beta) / state.beta
+
+
+def drive_lag_s(state: LagState, period_s: float) -> float:
+    """τ̂ = −T/ln(1 − β), the drive's time constant (0: an ideal drive)."""
+    return 0.0 if state.beta >= 1.0 else -period_s / math.log1p(-state.beta)
+
+
+def update(params: LagParams, state: LagState, motor: float, commands: tuple[float, ...]) -> LagState:
+    """One fresh motor sample ``motor`` = x(k); ``commands[i]`` = v(k−1−i), newest first (at
+    least max(transports) of them). A NaN sample breaks the pair: the next one starts again."""
+    x0 = state.x_prev
+    if not math.isfinite(motor):
+        return state._replace(x_prev=math.nan)
+    if not math.isfinite(x0):
+        return state._replace(x_prev=motor)
+    y = motor - x0
+    ns = params.transports
+    k = ns.index(state.n) if state.n in ns else 0
+    phi_sel = commands[ns[k] - 1] - x0
+    r = y - state.beta * phi_sel
+    r2 = r * r
+    s2 = state.scale2
+    lam = params.forget
+    if s2 > 0.0 and r2 > HUBER * HUBER * s2:
+        w = HUBER * math.sqrt(s2 / r2)
+        s2 = lam * s2 + (1.0 - lam) * HUBER * HUBER * s2
+    else:
+        w = 1.0
+        s2 = lam * s2 + (1.0 - lam) * r2 if s2 > 0.0 else r2
+    wy = w * y
+    syy = lam * state.syy + wy * y
+    spp, spy = [], []
+    best, best_res = -1, math.inf
+    cur_res = math.inf
+    bmin = params.beta_min
+    for i, n in enumerate(ns):
+        phi = commands[n - 1] - x0
+        a = lam * state.spp[i] + w * phi * phi
+        b = lam * state.spy[i] + wy * phi
+        spp.append(a)
+        spy.append(b)
+        if a >= params.min_excitation:
+            beta = min(max(b / a, bmin), 1.0)
+            res = syy - 2.0 * beta * b + beta * beta * a
+            if res < best_res:
+                best, best_res = i, res
+            if n == state.n:
+                cur_res = res
+    n_new, beta_new = state.n, state.beta
+    if best >= 0:
+        # keep the current transport unless another explains the motion clearly better
+        i = best if ns[best] == state.n or best_res < 0.9 * cur_res else k
+        n_new = ns[i]
+        beta_new = min(max(spy[i] / spp[i], bmin), 1.0)
+    return LagState(motor, syy, tuple(spp), tuple(spy), s2, n_new, beta_new)
