@@ -1,5 +1,5 @@
-"""Reading the log's channels other than /bowdend/tick: /bowdend/tension, /bowdend/setpoint_in
-and /bowdend/event.
+"""Reading the log's channels other than /bowdend/tick: /bowdend/tension, /bowdend/preview,
+/bowdend/setpoint_in and /bowdend/event.
 
 These are small and optional, so they go through the ``mcap`` library's own reader
 rather than bowdend's chunk reader, which is built for the tick channel's speed.
@@ -69,6 +69,12 @@ def read_tension(path: Paths) -> np.ndarray:
     """The /bowdend/tension rows (structured array of ``schema.TENSION_DTYPE``, in file order);
     empty when the log has no tension channel."""
     return _rows(path, schema.TENSION_TOPIC, schema.TENSION_SCHEMA_NAME, schema.decode_tension, schema.TENSION_DTYPE)
+
+
+def read_preview(path: Paths) -> np.ndarray:
+    """The /bowdend/preview rows, the controller's delay estimate per tick (structured array of
+    ``schema.PREVIEW_DTYPE``, in file order); empty when the log has no preview channel."""
+    return _rows(path, schema.PREVIEW_TOPIC, schema.PREVIEW_SCHEMA_NAME, schema.decode_preview, schema.PREVIEW_DTYPE)
 
 
 def read_setpoints(path: Paths) -> np.ndarray:

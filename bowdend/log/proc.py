@@ -17,11 +17,12 @@ group): it stops at EOF, after the daemon's safe stop.
 
 Pipe, daemon → child: first one JSON line (the TickLogWriter arguments), then frames of
 a 1-byte tag + payload: ``T`` + a /bowdend/tick CDR payload, ``N`` + a /bowdend/tension
-payload, ``S`` + a /bowdend/setpoint_in payload, ``E`` + u32 length + that many bytes (an
-event: int64 t_ns + its JSON, :func:`bowdend.log.events.pack_event`; the batch holding it
-is handed over at once), ``D`` + u64 count of records the daemon dropped (sent before
-closing). A batch larger than PIPE_BUF (one with a large event) may go in several writes:
-the rest of a partly written batch goes first next time.
+payload, ``P`` + a /bowdend/preview payload, ``S`` + a /bowdend/setpoint_in payload, ``E`` +
+u32 length + that many bytes (an event: int64 t_ns + its JSON,
+:func:`bowdend.log.events.pack_event`; the batch holding it is handed over at once),
+``D`` + u64 count of records the daemon dropped (sent before closing). A batch larger than
+PIPE_BUF (one with a large event) may go in several writes: the rest of a partly written
+batch goes first next time.
 Child → daemon, JSON lines: ``{"started": path}`` or ``{"error": ...}`` first, then
 ``{"paths": [...]}`` on rotation, ``{"error": ...}`` on a write error, and
 ``{"stats": {...}}`` last.
@@ -44,19 +45,20 @@ from bowdend import child
 from bowdend.log import schema
 from bowdend.log.jsonsafe import jsonable
 from bowdend.log.events import MAX_EVENT_BYTES, EventError, pack_event
-from bowdend.log.sink import EVENT, SETPOINT, TENSION, TICK
+from bowdend.log.sink import EVENT, PREVIEW, SETPOINT, TENSION, TICK
 from bowdend.log.writer import TickLogWriter, WriterStats
 
 BATCH = 16                       # records per pipe write: 16 x 130 B (tag + tick payload) < PIPE_BUF (4096)
 PIPE_SIZE = 1 << 20              # ask for a 1 MiB pipe where permitted: 256 slots of one batch (~4 s at 1 kHz)
 START_TIMEOUT_S = 20.0
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
-_TICK, _TENSION, _SETPOINT, _EVENT, _DROPPED = b"T", b"N", b"S", b"E", b"D"
+_TICK, _TENSION, _PREVIEW, _SETPOINT, _EVENT, _DROPPED = b"T", b"N", b"P", b"S", b"E", b"D"
 _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
 # What packing a record raises for a field out of range or of the wrong type: counted, skipped.
 _UNPACKABLE = (struct.error, TypeError, ValueError, IndexError, OverflowError, AttributeError)
 _Tick, _Tension, _Setpoint, _Event = schema.TickRecord, schema.TensionRecord, schema.SetpointRecord, schema.EventRecord
+_Preview = schema.PreviewRecord
 
 
 class WriterError(OSError):
@@ -74,6 +76,7 @@ class ProcessLogWriter:
         self.removed: list[str] = []
         self.tension = bool(writer_kwargs.get("tension", False))
         self.setpoints = bool(writer_kwargs.get("setpoints", False))
+        self.preview = bool(writer_kwargs.get("preview", False))
         self.max_queue = max_queue
         # sched: the child's scheduling (log.writer_sched, bowdend.child.lower_priority)
         self._args = {"path": self.path, "metadata": metadata, "max_queue": max_queue, "sched": sched, **writer_kwargs}
@@ -150,6 +153,8 @@ class ProcessLogWriter:
             elif cls is _Event:
                 body = pack_event(rec)
                 data = _EVENT + _U32.pack(len(body)) + body
+            elif cls is _Preview and self.preview:
+                data = _PREVIEW + schema.encode_preview(rec)
             elif cls is _Tension and self.tension:
                 data = _TENSION + schema.encode_tension(rec)
             else:
@@ -279,9 +284,9 @@ def _child(stdin: IO[bytes], out: IO[str]) -> int:
         return 2
     _say(out, started=w.path)
     paths, reported_error = 1, False
-    sizes = {_TICK: schema.PAYLOAD_SIZE, _TENSION: schema.TENSION_PAYLOAD_SIZE,
+    sizes = {_TICK: schema.PAYLOAD_SIZE, _TENSION: schema.TENSION_PAYLOAD_SIZE, _PREVIEW: schema.PREVIEW_PAYLOAD_SIZE,
              _SETPOINT: schema.SETPOINT_PAYLOAD_SIZE, _EVENT: _U32.size, _DROPPED: _U64.size}
-    kinds = {_TICK: TICK, _TENSION: TENSION, _SETPOINT: SETPOINT}
+    kinds = {_TICK: TICK, _TENSION: TENSION, _PREVIEW: PREVIEW, _SETPOINT: SETPOINT}
     read, put = stdin.read, w.write_encoded
     while True:
         tag = read(1)

@@ -134,7 +134,7 @@ def _offset(dt: np.dtype, name: str) -> int:
 
 
 #: Byte offset of the little-endian int64 ``t_ns`` in an encoded payload (CDR header
-#: included), the same in /bowdend/tick and /bowdend/tension: what the log writer process
+#: included), the same in /bowdend/tick and every fixed-size channel: what the log writer process
 #: reads to time a message without decoding it.
 T_NS_OFFSET: int = len(CDR_HEADER) + _offset(DTYPE, "t_ns")
 
@@ -279,6 +279,56 @@ def _decode_fixed(st: struct.Struct, make: Any, what: str, payload: bytes | byte
 
 def decode_tension(payload: bytes | bytearray | memoryview) -> TensionRecord:
     return _decode_fixed(_TENSION_STRUCT, TensionRecord._make, "Tension", payload)
+
+
+# --- /bowdend/preview: the controller's delay estimate, one message per tick (issue #18) -----
+# Optional (the run asks for it), a channel of its own like /bowdend/tension, so /bowdend/tick
+# keeps its fields. Six 8-byte fields, then the uint32: no padding (the rule in the module doc).
+
+PREVIEW_TOPIC = "/bowdend/preview"
+PREVIEW_SCHEMA_NAME = "bowdend/msg/Preview"
+PREVIEW_FIELDS: tuple[tuple[str, str], ...] = (
+    ("tick", "uint64"), ("t_ns", "int64"), ("preview_s", "float64"), ("switch_velocity", "float64"),
+    ("drive_lag_s", "float64"), ("delay_ticks", "float64"), ("transport_ticks", "uint32"))
+PREVIEW_SCHEMA_TEXT: str = (
+    "# bowdend preview and delay estimate, one message per control tick\n"
+    "uint64 tick  # the /bowdend/tick message of the same tick\n"
+    "int64 t_ns  # monotonic deadline of this tick, ns\n"
+    "float64 preview_s  # s ahead of the tick's time the target was evaluated at (the controller's delay D*T)\n"
+    "float64 switch_velocity  # rad/s: reference velocity at the side switch's horizon (NaN: the target's)\n"
+    "float64 drive_lag_s  # the drive's position-loop lag estimate tau_hat, s (NaN: preview_s fixed)\n"
+    "float64 delay_ticks  # D estimated: transport + lag, fractional ticks\n"
+    "uint32 transport_ticks  # estimated\n"
+)
+PREVIEW_DTYPE: np.dtype = np.dtype([(name, _NP_TYPE[typ]) for name, typ in PREVIEW_FIELDS])
+_PREVIEW_STRUCT = struct.Struct("<4s" + "".join(_STRUCT_CODE[typ] for _, typ in PREVIEW_FIELDS))
+#: Size in bytes of one encoded /bowdend/preview payload, CDR header included (56).
+PREVIEW_PAYLOAD_SIZE: int = _PREVIEW_STRUCT.size
+# CDR aligns each field to its size from the end of the header: packed == aligned here, no padding.
+assert all(_offset(PREVIEW_DTYPE, n) % field_dtype(PREVIEW_DTYPE, n).itemsize == 0 for n, _ in PREVIEW_FIELDS)
+assert len(CDR_HEADER) + _offset(PREVIEW_DTYPE, "t_ns") == T_NS_OFFSET
+
+
+class PreviewRecord(NamedTuple):
+    tick: int
+    t_ns: int
+    preview_s: float
+    switch_velocity: float
+    drive_lag_s: float
+    delay_ticks: float
+    transport_ticks: int
+
+
+assert PreviewRecord._fields == tuple(name for name, _ in PREVIEW_FIELDS)
+
+
+def encode_preview(rec: PreviewRecord) -> bytes:
+    """CDR payload (header included); ``struct.error`` for a field out of range."""
+    return _PREVIEW_STRUCT.pack(CDR_HEADER, *rec)
+
+
+def decode_preview(payload: bytes | bytearray | memoryview) -> PreviewRecord:
+    return _decode_fixed(_PREVIEW_STRUCT, PreviewRecord._make, "Preview", payload)
 
 
 # --- /bowdend/setpoint_in: streamed setpoints as they arrived (reference.kind: stream) ------

@@ -28,7 +28,7 @@ _COMPRESSION = {
 }
 
 #: Kinds of an encoded payload given to :meth:`McapSink.write_encoded`.
-TICK, TENSION, SETPOINT, EVENT = 0, 1, 2, 3
+TICK, TENSION, SETPOINT, EVENT, PREVIEW = 0, 1, 2, 3, 4
 _T_NS = struct.Struct("<q")
 
 # What an encoder raises for a record it cannot encode (out of range, wrong type): counted, skipped.
@@ -94,6 +94,7 @@ class McapSink:
         tension: bool = False,
         setpoints: bool = False,
         events: bool = True,
+        preview: bool = False,
     ) -> None:
         self.stream = stream
         self.encode = encode
@@ -122,6 +123,9 @@ class McapSink:
         self._seq: dict[int, int] = {}
         wanted = [(tension, TENSION, schema.TensionRecord, schema.encode_tension, schema.TENSION_TOPIC,
                    schema.TENSION_SCHEMA_NAME, schema.SCHEMA_ENCODING, schema.TENSION_SCHEMA_TEXT.encode(),
+                   schema.MESSAGE_ENCODING),
+                  (preview, PREVIEW, schema.PreviewRecord, schema.encode_preview, schema.PREVIEW_TOPIC,
+                   schema.PREVIEW_SCHEMA_NAME, schema.SCHEMA_ENCODING, schema.PREVIEW_SCHEMA_TEXT.encode(),
                    schema.MESSAGE_ENCODING),
                   (setpoints, SETPOINT, schema.SetpointRecord, schema.encode_setpoint, schema.SETPOINT_TOPIC,
                    schema.SETPOINT_SCHEMA_NAME, schema.SCHEMA_ENCODING, schema.SETPOINT_SCHEMA_TEXT.encode(),
@@ -168,7 +172,7 @@ class McapSink:
         return self.chunk_fill + k * self.record_size > self.chunk_size
 
     def write_iter(self, records: Iterable[Any]) -> None:
-        """Encode ``records`` (TickRecords; TensionRecords, SetpointRecords, EventRecords when the
+        """Encode ``records`` (TickRecords; Tension-, Preview-, Setpoint-, EventRecords when the
         sink has their channel) and add them to the file; unencodable ones are counted and skipped."""
         encode = self.encode
         off = self.offset_ns
@@ -189,7 +193,7 @@ class McapSink:
 
     def write_encoded(self, items: Iterable[tuple[int, bytes]]) -> None:
         """Add payloads that arrive encoded (the log writer process gets them so from the pipe):
-        ``(TICK | TENSION | SETPOINT, payload)``, each a complete CDR payload (header included)
+        ``(TICK | TENSION | PREVIEW | SETPOINT, payload)``, each a complete CDR payload (header included)
         of :mod:`bowdend.log.schema`, or ``(EVENT, events.pack_event(rec))``. Nothing is decoded:
         a message's time is the ``t_ns`` at its fixed offset (an event's: its first 8 bytes).
         A payload of a channel this log does not have is rejected."""

@@ -35,7 +35,8 @@ class WriterStats:
 
 def write_log(
     path: str | os.PathLike[str],
-    records: Iterable[schema.TickRecord | schema.TensionRecord | schema.SetpointRecord | schema.EventRecord],
+    records: Iterable[schema.TickRecord | schema.TensionRecord | schema.PreviewRecord | schema.SetpointRecord
+                      | schema.EventRecord],
     *,
     metadata: dict[str, str],
     chunk_size: int = 64 * 1024,
@@ -43,6 +44,7 @@ def write_log(
     offset_ns: int | None = None,
     tension: bool = False,
     setpoints: bool = False,
+    preview: bool = False,
 ) -> WriterStats:
     """Write ``records`` synchronously (offline tools, tests, benchmarks).
 
@@ -71,6 +73,7 @@ def write_log(
             clock_metadata=clock,
             tension=tension,
             setpoints=setpoints,
+            preview=preview,
         )
         sink.write_iter(records)
         sink.finish()

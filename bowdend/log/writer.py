@@ -91,6 +91,7 @@ class TickLogWriter(_PacedDrain):
         tension: bool = False,
         setpoints: bool = False,
         encoded: bool = False,
+        preview: bool = False,
     ) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -115,6 +116,7 @@ class TickLogWriter(_PacedDrain):
         self.retention_glob = retention_glob
         self.tension = tension     # also a /bowdend/tension channel (TensionRecords in the queue)
         self.setpoints = setpoints  # also /bowdend/setpoint_in (SetpointRecords); /bowdend/event always
+        self.preview = preview     # also a /bowdend/preview channel (PreviewRecords)
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
         self._period_ns = 1_000_000  # re-estimated from the records' tick and t_ns
@@ -141,7 +143,8 @@ class TickLogWriter(_PacedDrain):
         self._rejected_before = 0  # records rejected by the sinks of those files
 
     # ------------------------------------------------------------------ loop side
-    def write(self, rec: schema.TickRecord | schema.TensionRecord | schema.SetpointRecord | schema.EventRecord) -> None:
+    def write(self, rec: schema.TickRecord | schema.TensionRecord | schema.PreviewRecord | schema.SetpointRecord
+              | schema.EventRecord) -> None:
         """Queue one record.  O(1), never blocks, never raises for logging problems.
 
         The record is encoded later on the writer thread: an EventRecord's values must not be
@@ -153,7 +156,7 @@ class TickLogWriter(_PacedDrain):
 
     def write_encoded(self, kind: int, payload: bytes) -> None:
         """Queue one encoded payload (``kind``: :data:`bowdend.log.sink.TICK`, ``TENSION``,
-        ``SETPOINT`` or ``EVENT``) of a writer made with ``encoded=True``; it reaches the file
+        ``PREVIEW``, ``SETPOINT`` or ``EVENT``) of a writer made with ``encoded=True``; it reaches the file
         as it is. Same contract as :meth:`write`."""
         if self._accepting and len(self._q) < self.max_queue:
             self._q.append((kind, payload))
@@ -215,6 +218,7 @@ class TickLogWriter(_PacedDrain):
                 max_chunk_age_ns=self.max_chunk_age_ns,
                 tension=self.tension,
                 setpoints=self.setpoints,
+                preview=self.preview,
             )
             f.flush()  # header + metadata reach the OS now: fail here, not in the thread
         except BaseException:

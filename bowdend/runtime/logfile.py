@@ -13,10 +13,11 @@ from bowdend.log.writer import LogPathError, TickLogWriter
 
 
 def open_writer(cfg: Config, path: Path, metadata: dict[str, str], retention_glob: str | None,
-                tension: bool, setpoints: bool = False) -> Any:
+                tension: bool, setpoints: bool = False, preview: bool = False) -> Any:
     """A started ProcessLogWriter or TickLogWriter for ``path``: UsageError (exit 2) for a
     path the operator must fix (a symlink planted there), BowdendError for the rest.
-    ``setpoints``: the run takes streamed setpoints (a /bowdend/setpoint_in channel)."""
+    ``setpoints``: the run takes streamed setpoints (a /bowdend/setpoint_in channel);
+    ``preview``: the run logs the controller's delay estimate (a /bowdend/preview channel)."""
     lc = cfg.log
     cls: Any = ProcessLogWriter if lc.writer == "process" else TickLogWriter
     extra = {"sched": lc.writer_sched} if lc.writer == "process" else {}
@@ -24,7 +25,7 @@ def open_writer(cfg: Config, path: Path, metadata: dict[str, str], retention_glo
                  chunk_size=lc.chunk_kib * 1024, compression=lc.compression,
                  max_chunk_age_s=lc.max_loss_s / 2, rotate_bytes=int(lc.rotate_mb * 2**20),
                  rotate_s=lc.rotate_s, keep_bytes=int(lc.keep_mb * 2**20),
-                 retention_glob=retention_glob, tension=tension, setpoints=setpoints)
+                 retention_glob=retention_glob, tension=tension, setpoints=setpoints, preview=preview)
     try:
         writer.start()
     except LogPathError as exc:
