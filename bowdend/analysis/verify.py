@@ -46,6 +46,7 @@ CONTROLLER_FLAGS = 0
 for _name in ("RATE_LIMITED", "PROJECTED", "ADAPT_SKIPPED", "LIMITED", "DIVERGED"):
     CONTROLLER_FLAGS |= int(getattr(ad, _name, 0))
 COMPARED = ("command", "error", "m", "c_r", "c_l", "flags")
+LAG_COMPARED = ("preview_s", "drive_lag_s", "delay_ticks", "residual_lag_s", "transport_ticks")  # preview auto
 PROGRESS_EVERY = 100_000
 @dataclass
 class Mismatch:
@@ -121,28 +122,59 @@ class VerifyResult:
 def recompute(controller: modes.Controller, state: Any, reference: list[float],
               target: list[float], target_velocity: list[float], joint: list[float], fresh: list[bool],
               progress: Callable[[int, int], None] | None = None, tension: list[float] | None = None,
+              motor: list[float] | None = None, motor_fresh: list[bool] | None = None,
+              switch: list[float] | None = None, lags: list[tuple[float, ...]] | None = None,
               ) -> tuple[list[float], list[float], list[tuple[float, float, float]], list[int], Any]:
     """Feed logged inputs through the mode's ``step`` from ``state``: (commands, errors,
     logged estimates (m, c_r, c_l) after each step, flags, final state), the estimates
     through the same ``controller.estimates`` the daemon logs. ``tension``: the input of
-    the tension feedforward per tick (None: 0, no sensor used). ``progress(done, total)``
-    is called every PROGRESS_EVERY ticks."""
+    the tension feedforward per tick (None: 0, no sensor used); ``motor``, ``motor_fresh``,
+    ``switch``: the lag estimate's input and the switch velocity (/bowdend/preview; None: not
+    fed). ``lags``, when given, gets per tick (preview used, τ̂, D, residual, transport) of the online
+    estimate. ``progress(done, total)`` is called every PROGRESS_EVERY ticks."""
     step, estimates, params, Input = controller.step, controller.estimates, controller.params, ad.ControllerInput
     commands: list[float] = []
     errors: list[float] = []
     est: list[tuple[float, float, float]] = []
     flags: list[int] = []
     total = len(reference)
+    nan = math.nan
     tensions = tension if tension is not None else [0.0] * total
-    for i, (r, tg, tv, j, f, tn) in enumerate(zip(reference, target, target_velocity, joint, fresh, tensions)):
+    motors = motor if motor is not None else [nan] * total
+    mfresh = motor_fresh if motor_fresh is not None else [False] * total
+    switches = switch if switch is not None else [nan] * total
+    horizon, lag_of = controller.horizon, controller.lag
+    estimated = lags is not None and lag_of is not None and lag_of(state) is not None
+    for i, (r, tg, tv, j, f, tn, m, mf, sv) in enumerate(zip(reference, target, target_velocity, joint, fresh,
+                                                                  tensions, motors, mfresh, switches)):
         if progress is not None and i % PROGRESS_EVERY == 0:
             progress(i, total)
-        state, out = step(params, state, Input(r, tg, tv, j, f, tn))
+        preview = horizon(state)[0] if estimated and horizon is not None else nan
+        state, out = step(params, state, Input(r, tg, tv, j, f, tn, m, mf, sv))
         commands.append(out.command)
         errors.append(out.error)
         est.append(estimates(state))
         flags.append(out.flags)
+        if estimated and lags is not None and lag_of is not None:
+            lag_s, n, d, residual = lag_of(state)   # type: ignore[misc]
+            lags.append((preview, lag_s, d, residual, float(n)))
     return commands, errors, est, flags, state
+
+
+def preview_input(table: TickTable, ticks: np.ndarray) -> dict[str, list[float]] | None:
+    """The /bowdend/preview columns at each of ``ticks`` (NaN where a tick has no row), None
+    when the log has no such channel (a fixed preview without the #18 switch: nothing to feed)."""
+    from bowdend.log.channels import read_preview
+    rows = read_preview(table.path) if table.path else np.zeros(0)
+    if not len(rows):
+        return None
+    index = {t: i for i, t in enumerate(rows["tick"].astype(np.int64).tolist())}
+    pick = [index.get(t, -1) for t in ticks.tolist()]
+    out = {}
+    for name in ("preview_s", "switch_velocity") + LAG_COMPARED[1:]:
+        col = rows[name].astype(np.float64).tolist()
+        out[name] = [col[i] if i >= 0 else math.nan for i in pick]
+    return out
 
 
 def tension_input(table: TickTable, ticks: np.ndarray, result: "VerifyResult") -> list[float]:
@@ -244,12 +276,18 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
         result.notes.append(f"{len(bounds) - 1} controller change(s) at run time re-run from the log's events")
     commands, errors, flags = [], [], []
     est: list[tuple[float, float, float]] = []
+    pv = preview_input(table, ticks_all)
+    motor = table["motor_position"][run].tolist() if pv is not None else None
+    motor_fresh = ((col["flags"] & int(Flag.STALE_MOTOR)) == 0).tolist() if pv is not None else None
+    lags: list[tuple[float, ...]] | None = [] if pv is not None else None
     inputs = (col["reference"].tolist(), col["target"].tolist(), col["target_velocity"].tolist(),
-              col["joint_position"].tolist(), fresh, tension)
+              col["joint_position"].tolist(), fresh, tension, motor, motor_fresh,
+              pv["switch_velocity"] if pv is not None else None)
     for n, (lo, ctl) in enumerate(bounds):
         hi = bounds[n + 1][0] if n + 1 < len(bounds) else len(run)
-        r, tg, tv, j, f, tn = (x[lo:hi] if x is not None else None for x in inputs)
-        c, er, es, fl, state = recompute(ctl, modes.carry_state(ctl, state), r, tg, tv, j, f, progress, tn)
+        r, tg, tv, j, f, tn, mo, mf, sv = (x[lo:hi] if x is not None else None for x in inputs)
+        c, er, es, fl, state = recompute(ctl, modes.carry_state(ctl, state), r, tg, tv, j, f, progress, tn,
+                                         mo, mf, sv, lags)
         commands += c
         errors += er
         est += es
@@ -261,6 +299,12 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
     e = np.array(est, dtype=np.float64).reshape(-1, 3)
     again = {"command": np.array(commands, dtype=np.float64), "error": np.array(errors, dtype=np.float64),
              "m": e[:, 0], "c_r": e[:, 1], "c_l": e[:, 2]}
+    if pv is not None and lags is not None and len(lags) == len(run):
+        # the online lag estimate, and the preview it gave each tick, re-run too (#18)
+        lg = np.array(lags, dtype=np.float64).reshape(-1, len(LAG_COMPARED))
+        for k, name in enumerate(LAG_COMPARED):
+            again[name] = lg[:, k]
+            col[name] = np.array(pv[name], dtype=np.float64)
     bad = np.zeros(len(run), dtype=bool)
     for name, values in again.items():
         bad |= values.view(np.int64) != np.ascontiguousarray(col[name], dtype=np.float64).view(np.int64)

@@ -64,6 +64,9 @@ class ControllerParams:
     lead_share: float = 0.0                        # the switch leads by this share of the crossing time (Eqn 16)
     gamma_delay: float = 0.0                       # > 0: the gain is min(γ, gamma_delay/D) for the D in use
     lag_ticks: float = 0.0                         # the drive-lag part of a fixed D (preview_s · rate)
+    residual_lo: float = 0.0                       # s: bounds of the adapted residual lag Θ̂₄ (Eqn 17);
+    residual_hi: float = 0.0                       # both 0: not adapted
+    gamma_residual: float = 0.1                    # Θ̂₄'s gain relative to γ: slower than Θ̂ (Eqn 17)
 
     @property
     def adapts(self) -> bool:
@@ -87,9 +90,10 @@ class ControllerState(NamedTuple):
     command: float                                  # v sent at the previous tick
     side: float                                     # X_r of the previous tick
     # ω of the last D commands, oldest first; with params.paired each entry is
-    # (X_r, −v, X_l, target aimed at, ticks since the switch last moved)
+    # (X_r, −v, X_l, target aimed at, ticks since the switch last moved, its velocity)
     history: tuple[tuple[float, ...], ...]
     lag: lagmod.LagState | None = None              # the drive's lag estimate (params.lag)
+    residual: float = 0.0                           # Θ̂₄, s: the lag beyond the drive's (Eqn 17)
 
 
 class ControllerInput(NamedTuple):
@@ -117,18 +121,19 @@ def initial_state(params: ControllerParams, motor_position: float) -> Controller
 
 
 def delay(params: ControllerParams, state: ControllerState) -> float:
-    """The delay D in (fractional) ticks: estimated (Eqn 14) or fixed (Eqn 7)."""
+    """The delay D in (fractional) ticks: estimated (Eqns 14, 17) or fixed (Eqn 7)."""
     if state.lag is not None:
-        return lagmod.delay_ticks(state.lag)
+        return lagmod.delay_ticks(state.lag) + (state.residual / params.period_s if state.residual else 0.0)
     return float(params.delay_ticks)
 
 
-def lag_estimate(params: ControllerParams, state: ControllerState) -> tuple[float, int, float] | None:
-    """(τ̂ s, transport ticks, D ticks) of the online estimate (None: preview_s is fixed)."""
+def lag_estimate(params: ControllerParams, state: ControllerState) -> tuple[float, int, float, float] | None:
+    """(τ̂ s, transport ticks, D ticks in use, residual Θ̂₄ s) of the online estimate (None:
+    preview_s is fixed)."""
     lag = state.lag
     if lag is None:
         return None
-    return lagmod.drive_lag_s(lag, params.period_s), lag.n, lagmod.delay_ticks(lag)
+    return lagmod.drive_lag_s(lag, params.period_s), lag.n, delay(params, state), state.residual
 
 
 def horizon(params: ControllerParams, state: ControllerState) -> tuple[float, float]:
@@ -142,8 +147,11 @@ def horizon(params: ControllerParams, state: ControllerState) -> tuple[float, fl
     # Eqn 16: a reversal reaches the motor after the transport ticks (a lag responds at once to a
     # turn); the joint then holds for the crossing, ≈ the band at the rate limit plus the lag's
     # smear; the switch leads so that a share of that hold falls before the reference turns.
-    transport = state.lag.n if state.lag is not None else params.delay_ticks - round(params.lag_ticks)
-    lag_s = (d - transport) * params.period_s
+    lag = state.lag
+    if lag is not None:           # the drive's part: the residual (a compliance) delays both sides alike
+        transport, lag_s = lag.n, max(0.0, lagmod.delay_ticks(lag) - lag.n) * params.period_s
+    else:
+        transport, lag_s = params.delay_ticks - round(params.lag_ticks), params.lag_ticks * params.period_s
     t1, t2, t3 = state.theta
     crossing = (t1 - t3) / t2 / params.max_step * params.period_s      # (ĉ_r − ĉ_l) at the rate limit
     hold = min(crossing + LAG_SMEAR * lag_s, MAX_HOLD_S)
@@ -160,7 +168,8 @@ def sigma(params: ControllerParams, norm: float) -> float:
 
 
 def adapt(params: ControllerParams, theta: tuple[float, float, float],
-          omega: tuple[float, ...], error: float, gamma: float | None = None) -> tuple[tuple[float, float, float], bool]:
+          omega: tuple[float, ...], error: float,
+          gamma: float | None = None) -> tuple[tuple[float, float, float], bool]:
     """Normalised gradient step with σ-modification, then projection (docs/control.md, Eqns 4-6).
     ``omega``: the regressor (its first three entries). Returns (Θ̂', projected)."""
     t1, t2, t3 = theta
@@ -244,14 +253,40 @@ def step(params: ControllerParams, state: ControllerState,
     return ControllerState(theta, command, x_r, history), ControllerOutput(command, error, flags)
 
 
+def adapt_residual(params: ControllerParams, theta: tuple[float, float, float], residual: float,
+                   entry: tuple[float, ...], error: float, gamma: float,
+                   floor: float = -math.inf) -> tuple[tuple[float, float, float], float, int]:
+    """Eqns 4-6 and 17 in one normalised step: the regressor is ω extended by the velocity the
+    paired command aimed at, ω₄ = θ̇(aim), whose parameter is the lag left over, Θ₄ = the delay
+    the drive's estimate does not hold (a compliant cable's, a bias of the fit). Returns (Θ̂',
+    Θ̂₄', flags); Θ̂ is kept when the result is not finite. ``floor``: Θ̂₄ never takes the total
+    delay below the transport ticks."""
+    t1, t2, t3 = theta
+    w1, w2, w3, w4 = entry[0], entry[1], entry[2], entry[5]
+    g = gamma * error / (1.0 + w1 * w1 + w2 * w2 + w3 * w3 + w4 * w4)
+    s = sigma(params, math.sqrt(t1 * t1 + t2 * t2 + t3 * t3))
+    n1 = t1 - g * w1 - s * t1
+    n2 = t2 - g * params.gamma_m * w2 - s * t2
+    n3 = t3 - g * w3 - s * t3
+    n4 = residual - params.gamma_residual * g * w4
+    p1 = n1 if n1 >= 0.0 else 0.0
+    p3 = n3 if n3 <= 0.0 else 0.0
+    p2 = min(max(n2, params.m_min), params.m_max)
+    p4 = min(max(n4, max(params.residual_lo, floor)), params.residual_hi)
+    if not (math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3) and math.isfinite(p4)):
+        return theta, residual, DIVERGED
+    return (p1, p2, p3), p4, PROJECTED if (p1 != n1 or p2 != n2 or p3 != n3 or p4 != n4) else 0
+
+
 def _step_paired(params: ControllerParams, state: ControllerState,
                  inp: ControllerInput) -> tuple[ControllerState, ControllerOutput]:
-    """The step of #18 (docs/control.md, Eqns 14-16): the lag estimated from the motor, each
+    """The step of #18 (docs/control.md, Eqns 14-17): the lag estimated from the motor, each
     error paired with the target its command aimed at, no update from a regressor whose
     switch was moving (or whose command the limits cut) within the last D ticks."""
     error = inp.joint - inp.reference
     flags = 0
     theta = state.theta
+    residual = state.residual
     history = state.history
     n = len(history)
     lag = state.lag
@@ -263,7 +298,7 @@ def _step_paired(params: ControllerParams, state: ControllerState,
             lag = lagmod.update(lp, lag, inp.motor, tuple(-history[-i][1] for i in range(1, lp.transports[-1] + 1)))
         else:
             lag = lag._replace(x_prev=inp.motor)
-        d_float = lagmod.delay_ticks(lag)
+        d_float = lagmod.delay_ticks(lag) + residual / params.period_s
     else:
         d_float = float(params.delay_ticks)
     d = max(1, round(d_float))
@@ -273,8 +308,12 @@ def _step_paired(params: ControllerParams, state: ControllerState,
             entry = history[n - d]
             aimed = inp.joint - entry[3]
             if math.isfinite(aimed) and (params.transition <= 0.0 or entry[4] >= d):
-                gamma = min(params.gamma, params.gamma_delay / d_float) if params.gamma_delay > 0.0 else None
-                theta, bits = _adapted(params, theta, entry, aimed, gamma)
+                gamma = min(params.gamma, params.gamma_delay / d_float) if params.gamma_delay > 0.0 else params.gamma
+                if params.residual_hi > params.residual_lo and lag is not None:
+                    floor = (lag.n - lagmod.delay_ticks(lag)) * params.period_s
+                    theta, residual, bits = adapt_residual(params, theta, residual, entry, aimed, gamma, floor)
+                else:
+                    theta, bits = _adapted(params, theta, entry, aimed, gamma)
                 flags = (flags & ~ADAPT_SKIPPED) | bits
 
     velocity = inp.switch_velocity if inp.switch_velocity == inp.switch_velocity else inp.target_velocity
@@ -285,5 +324,6 @@ def _step_paired(params: ControllerParams, state: ControllerState,
     moving = limited or (eps > 0.0 and eps < x_r < 1.0 - eps)
     settled = 0 if moving else (history[-1][4] + 1 if n else 0)
     history = history[1:] if n >= params.ring else history
-    history = history + ((x_r, -command, 1.0 - x_r, inp.target, settled),)
-    return ControllerState(theta, command, x_r, history, lag), ControllerOutput(command, error, flags)
+    history = history + ((x_r, -command, 1.0 - x_r, inp.target, settled, inp.target_velocity),)
+    return (ControllerState(theta, command, x_r, history, lag, residual),
+            ControllerOutput(command, error, flags))

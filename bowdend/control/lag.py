@@ -14,7 +14,9 @@ a first-order drive, exactly discretised (β = 1 − e^(−T/τ)); β = 1 is an 
 scalar least-squares fit per n with exponential forgetting, so it follows a drive that
 changes and forgets the start; samples with a large residual r (a speed-saturated drive, a
 skipped deadline, a bad sample) are down-weighted (Huber weight with a winsorised scale),
-so they cannot drag the estimate. The n with the smallest residual wins. The delay the
+so they cannot drag the estimate. A fit is used once it is excited and explains most of the
+motion (a motor at rest, encoder noise only, would otherwise read as an ideal drive). The n
+with the smallest residual wins. The delay the
 controller uses is the model's low-frequency (group) delay, D̂ = n + (1 − β)/β ticks, what a
 slowly varying command sees: x(t) ≈ v(t − D̂·T).
 
@@ -28,6 +30,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 HUBER = 3.0          # residuals beyond HUBER·scale get the weight HUBER·scale/|r|
+SCALE_S = 0.1        # the residual scale's own memory: short, so a bad first sample is soon forgotten
+MIN_R2 = 0.75        # a fit must explain this share of the motor's motion (noise at rest explains ½)
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,12 +104,13 @@ def update(params: LagParams, state: LagState, motor: float, commands: tuple[flo
     r2 = r * r
     s2 = state.scale2
     lam = params.forget
+    mu = params.period_s / SCALE_S
     if s2 > 0.0 and r2 > HUBER * HUBER * s2:
         w = HUBER * math.sqrt(s2 / r2)
-        s2 = lam * s2 + (1.0 - lam) * HUBER * HUBER * s2
+        s2 += mu * (HUBER * HUBER - 1.0) * s2          # winsorised: an outlier counts as 3 σ
     else:
         w = 1.0
-        s2 = lam * s2 + (1.0 - lam) * r2 if s2 > 0.0 else r2
+        s2 = s2 + mu * (r2 - s2) if s2 > 0.0 else r2
     wy = w * y
     syy = lam * state.syy + wy * y
     spp, spy = [], []
@@ -118,7 +123,7 @@ def update(params: LagParams, state: LagState, motor: float, commands: tuple[flo
         b = lam * state.spy[i] + wy * phi
         spp.append(a)
         spy.append(b)
-        if a >= params.min_excitation:
+        if a >= params.min_excitation and b * b >= MIN_R2 * a * syy:
             beta = min(max(b / a, bmin), 1.0)
             res = syy - 2.0 * beta * b + beta * beta * a
             if res < best_res:

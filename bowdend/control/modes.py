@@ -34,8 +34,8 @@ class Controller:
     # (preview, switch) s ahead of the tick's time, before the step (adaptive.horizon); None:
     # both delay_ticks periods
     horizon: Callable[[Any], tuple[float, float]] | None = None
-    # the drive's lag estimate in the state: (τ̂ s, transport ticks, D ticks), None without one
-    lag: Callable[[Any], tuple[float, int, float] | None] | None = None
+    # the lag estimate in the state: (τ̂ s, transport ticks, D ticks, residual s), None without one
+    lag: Callable[[Any], tuple[float, int, float, float] | None] | None = None
 
 
 def adaptive_family(params: ad.ControllerParams, feedback: fbk.FeedbackParams) -> Controller:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 from dataclasses import MISSING, asdict, fields
 from enum import Enum
@@ -130,6 +131,11 @@ def period_s(table: TickTable) -> float:
 def _value(tp: Any, v: Any, where: str) -> Any:
     """A logged JSON value back into the field type ``tp`` of a params dataclass. Numbers
     are kept as logged (JSON keeps int vs float); infinities come back from "inf"/"-inf"."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):     # Optional[X]: None or an X
+        if v is None:
+            return None
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _value(inner[0], v, where) if len(inner) == 1 else v
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(v, dict):
             raise ValueError(f"{where}: expected an object, got {v!r}")

@@ -283,13 +283,14 @@ def decode_tension(payload: bytes | bytearray | memoryview) -> TensionRecord:
 
 # --- /bowdend/preview: the controller's delay estimate, one message per tick (issue #18) -----
 # Optional (the run asks for it), a channel of its own like /bowdend/tension, so /bowdend/tick
-# keeps its fields. Six 8-byte fields, then the uint32: no padding (the rule in the module doc).
+# keeps its fields. Seven 8-byte fields, then the uint32: no padding (the rule in the module doc).
 
 PREVIEW_TOPIC = "/bowdend/preview"
 PREVIEW_SCHEMA_NAME = "bowdend/msg/Preview"
 PREVIEW_FIELDS: tuple[tuple[str, str], ...] = (
     ("tick", "uint64"), ("t_ns", "int64"), ("preview_s", "float64"), ("switch_velocity", "float64"),
-    ("drive_lag_s", "float64"), ("delay_ticks", "float64"), ("transport_ticks", "uint32"))
+    ("drive_lag_s", "float64"), ("delay_ticks", "float64"), ("residual_lag_s", "float64"),
+    ("transport_ticks", "uint32"))
 PREVIEW_SCHEMA_TEXT: str = (
     "# bowdend preview and delay estimate, one message per control tick\n"
     "uint64 tick  # the /bowdend/tick message of the same tick\n"
@@ -297,12 +298,13 @@ PREVIEW_SCHEMA_TEXT: str = (
     "float64 preview_s  # s ahead of the tick's time the target was evaluated at (the controller's delay D*T)\n"
     "float64 switch_velocity  # rad/s: reference velocity at the side switch's horizon (NaN: the target's)\n"
     "float64 drive_lag_s  # the drive's position-loop lag estimate tau_hat, s (NaN: preview_s fixed)\n"
-    "float64 delay_ticks  # D estimated: transport + lag, fractional ticks\n"
+    "float64 delay_ticks  # D in use: transport + drive lag + residual, fractional ticks\n"
+    "float64 residual_lag_s  # the lag beyond the drive's, adapted from the joint error, s (NaN: fixed)\n"
     "uint32 transport_ticks  # estimated\n"
 )
 PREVIEW_DTYPE: np.dtype = np.dtype([(name, _NP_TYPE[typ]) for name, typ in PREVIEW_FIELDS])
 _PREVIEW_STRUCT = struct.Struct("<4s" + "".join(_STRUCT_CODE[typ] for _, typ in PREVIEW_FIELDS))
-#: Size in bytes of one encoded /bowdend/preview payload, CDR header included (56).
+#: Size in bytes of one encoded /bowdend/preview payload, CDR header included (64).
 PREVIEW_PAYLOAD_SIZE: int = _PREVIEW_STRUCT.size
 # CDR aligns each field to its size from the end of the header: packed == aligned here, no padding.
 assert all(_offset(PREVIEW_DTYPE, n) % field_dtype(PREVIEW_DTYPE, n).itemsize == 0 for n, _ in PREVIEW_FIELDS)
@@ -316,6 +318,7 @@ class PreviewRecord(NamedTuple):
     switch_velocity: float
     drive_lag_s: float
     delay_ticks: float
+    residual_lag_s: float
     transport_ticks: int
 
 

@@ -50,6 +50,7 @@ class Step(NamedTuple):
     ref_flags: int             # the reference source's tick flags (stale, clipped, blending)
     ref_token: Any             # what the source keeps of this tick (committed with the step)
     switch_velocity: float = NAN   # θ̇_d at the side switch's horizon (NaN: the target's)
+    preview_s: float = NAN         # how far ahead the target was taken
 
 
 class Prepared(NamedTuple):
@@ -70,6 +71,7 @@ class Axis:
         self.controller = build.controller(cfg, self.peak_velocity)
         self.params = self.controller.params
         self.lag_estimated = getattr(self.params, "lag", None) is not None   # preview_s auto
+        self.logs_preview = bool(getattr(self.params, "paired", False))      # /bowdend/preview
         self.initial_est = tuple(Backlash.from_theta(build.controller_params(cfg).initial))
         self.motor = build.motor(cfg)
         self.encoder = build.encoder(cfg)
@@ -246,12 +248,14 @@ class Axis:
         key = (tick, len(self.pending))
         cached = self._ref_cache
         if cached is not None and cached[0] == key:
-            sample, token, switch_v = cached[1], cached[2], cached[3]
+            sample, token, switch_v, preview = cached[1], cached[2], cached[3], cached[4]
         else:
             preview, switch = self.horizon()
             sample, token = self.source.step(tick, t_s, self.pending, preview)
             switch_v = self.source.velocity_at(t_s + switch) if switch is not None else NAN
-            self._ref_cache = (key, sample, token, switch_v)
+            if preview is None:
+                preview = self.preview_s
+            self._ref_cache = (key, sample, token, switch_v, preview)
         ref, ref_v, tgt, tgt_v, rflags = sample
         tension = self.tension.value if self.tension_used and self.tension.value is not None else 0.0
         motor = self.motor.position
@@ -259,7 +263,7 @@ class Axis:
                                          ad.ControllerInput(ref, tgt, tgt_v, self.encoder.position, joint_fresh,
                                                             tension, NAN if motor is None else motor, motor_fresh,
                                                             switch_v))
-        return Step(ctrl, out, ref, ref_v, tgt, tgt_v, rflags, token, switch_v)
+        return Step(ctrl, out, ref, ref_v, tgt, tgt_v, rflags, token, switch_v, preview)
 
     def horizon(self) -> tuple[float | None, float | None]:
         """(preview, switch) s ahead for this tick: the preview when it is estimated (None: the
@@ -413,6 +417,17 @@ class Axis:
         return schema.TickRecord(tick, t_ns, ref, ref_v, tgt, tgt_v, self.command,
                                  NAN if mp is None else mp, NAN if jp is None else jp, err,
                                  m, c_r, c_l, late_ns, step_ns, int(flags), int(phase))
+
+    def preview_record(self, tick: int, t_ns: int) -> schema.PreviewRecord | None:
+        """This RUNNING tick's preview and the lag estimate after its step (None: not RUNNING, or
+        a controller without either)."""
+        s = self.step
+        if s is None or not self.logs_preview:
+            return None
+        est = self.controller.lag(s.ctrl) if self.controller.lag is not None else None
+        lag_s, n, d, residual = est if est is not None else (NAN, self.cfg.controller.transport_ticks,
+                                                             float(self.controller.delay_ticks), NAN)
+        return schema.PreviewRecord(tick, t_ns, s.preview_s, s.switch_velocity, lag_s, d, residual, n)
 
     def tension_record(self, tick: int, t_ns: int) -> schema.TensionRecord | None:
         if self.tension is None:

@@ -348,6 +348,9 @@ class Daemon:
                 tension = ax.tension_record(wake.tick, wake.deadline_ns)
                 if tension is not None:
                     writer.write(tension)
+                preview = ax.preview_record(wake.tick, wake.deadline_ns)
+                if preview is not None:
+                    writer.write(preview)
             for sink in self.sinks:
                 sink.write(rec)
             if ax.source_event is not None:
@@ -404,7 +407,8 @@ class Daemon:
         if self.log_path is not None:
             self.writer = open_writer(self.cfg, self.log_path, log_metadata(self.cfg, self.axis.controller),
                                       self.retention_glob, tension=self.axis.tension is not None,
-                                      setpoints=True)    # a change may make it a stream
+                                      setpoints=True,    # a change may make it a stream
+                                      preview=self.axis.logs_preview)
         lp = self.cfg.loop
         if self.realtime:
             rt = setup_realtime(lp.priority, lp.cpus, lp.lock_memory, lp.gc_freeze)

@@ -45,7 +45,7 @@ its ``_fields`` has ``motor``. The lag estimate: ``bowdend.control.lag.estimate(
 from __future__ import annotations
 
 import argparse
-import importlib
+import dataclasses
 import json
 import math
 import os
@@ -55,7 +55,7 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -63,6 +63,7 @@ from bowdend import config
 from bowdend.control import adaptive as ad
 from bowdend.control import hysteresis as hy
 from bowdend.control import metrics
+from bowdend.control import modes
 from bowdend.errors import BowdendError
 from bowdend.runtime import build
 from drivers.sim import plant as plant_mod
@@ -74,11 +75,8 @@ MODES = ("none", "adaptive", "bouc-wen", "hysteresis", "adaptive+pi")
 PI = "{kp: 0.2, ki: 15, limit: 0.15}"
 INPUT = ad.ControllerInput
 NEW_INPUT = "motor" in INPUT._fields
-try:
-    _lag: Any = importlib.import_module("bowdend.control.lag")
-except ImportError:
-    _lag = None
-LAG_ESTIMATE: Callable[[Any], Any] | None = getattr(_lag, "estimate", None)
+# modes.Controller.lag(state) -> (τ̂ s, transport, D) | None, on the new code only
+LAG_ESTIMATE = "lag" in {f.name for f in dataclasses.fields(modes.Controller)}
 
 
 def api() -> str:
@@ -86,7 +84,7 @@ def api() -> str:
     probe = build.controller(base_config("none"), 1.0)
     parts = ["horizon" if hasattr(probe, "horizon") else "delay_ticks·T preview",
              "motor/switch inputs" if NEW_INPUT else "6-field input",
-             "lag.estimate" if LAG_ESTIMATE else "no lag estimate"]
+             "Controller.lag" if LAG_ESTIMATE else "no lag estimate"]
     return ", ".join(parts)
 
 
@@ -119,15 +117,10 @@ def controller(mode: str, peak: float, model: hy.HysteresisModel | None = None) 
     return build.controller(base_config(mode), peak)
 
 
-def lag_of(state: Any) -> float:
+def lag_of(ctrl: Any, state: Any) -> float:
     """The controller's drive-lag estimate in s (nan when it has none)."""
-    if LAG_ESTIMATE is None:
-        return math.nan
-    inner = getattr(state, "inner", state)
-    try:
-        est = LAG_ESTIMATE(inner)
-    except (AttributeError, TypeError):       # a state that carries no estimate (another mode)
-        return math.nan
+    fn = getattr(ctrl, "lag", None)
+    est = fn(state) if fn is not None else None
     return math.nan if est is None else float(est[0])
 
 
@@ -155,7 +148,7 @@ def closed_loop(plant: pm.Plant, ctrl: Any, duration: float, track_lag: bool = F
     step, params, p_step = ctrl.step, ctrl.params, plant_mod.step
     horizon = getattr(ctrl, "horizon", None)
     fixed = ctrl.delay_ticks * T
-    estimate = LAG_ESTIMATE if track_lag else None
+    estimate = track_lag and getattr(ctrl, "lag", None) is not None
     held = ps.motor                                   # the drive holds where it is
     n = int(round(duration * RATE_HZ))
     err, mot, jnt, lag = np.empty(n), np.empty(n), np.empty(n), np.full(n, math.nan)
@@ -180,8 +173,8 @@ def closed_loop(plant: pm.Plant, ctrl: Any, duration: float, track_lag: bool = F
         state, out = step(params, state, inp)
         held = out.command - align
         err[k], mot[k], jnt[k] = out.error, x, y
-        if estimate is not None:
-            lag[k] = lag_of(state)
+        if estimate:
+            lag[k] = lag_of(ctrl, state)
     return Run(err, mot, jnt, lag, state, time.perf_counter() - t0)
 
 

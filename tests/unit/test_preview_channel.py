@@ -35,7 +35,7 @@ def preview(i: int) -> PreviewRecord:
     """Values that a lossy path would change: NaN, -0.0, subnormals, a large uint32."""
     return PreviewRecord(i, 5_000 + i * 1_000_000, 0.001 * i, NAN if i % 3 == 0 else -0.25 * i,
                          NAN if i % 5 == 0 else 5e-324 * i, -0.0 if i == 1 else 2.5 + 0.01 * i,
-                         (0, 1, 7, 2**32 - 1)[i % 4])
+                         NAN if i % 2 else -0.004 * i, (0, 1, 7, 2**32 - 1)[i % 4])
 
 
 def row_bytes(rows: np.ndarray) -> list[bytes]:
@@ -51,8 +51,9 @@ def expected(recs: list[PreviewRecord]) -> list[bytes]:
 
 def test_preview_payload_matches_the_documented_layout():
     """CDR header 00 01 00 00, then uint64 tick, int64 t_ns, float64 preview_s, switch_velocity,
-    drive_lag_s, delay_ticks, uint32 transport_ticks, little-endian, no padding: 56 bytes."""
-    rec = PreviewRecord(9, 0x0102030405060708, 0.25, NAN, 0.0625, -2.5, 3)
+    drive_lag_s, delay_ticks, residual_lag_s, uint32 transport_ticks, little-endian, no padding:
+    64 bytes."""
+    rec = PreviewRecord(9, 0x0102030405060708, 0.25, NAN, 0.0625, -2.5, 0.75, 3)
     golden = bytes.fromhex(
         "00010000"
         "0900000000000000"             # tick 9
@@ -61,8 +62,9 @@ def test_preview_payload_matches_the_documented_layout():
         "000000000000f87f"             # switch_velocity NaN (the target's)
         "000000000000b03f"             # drive_lag_s 0.0625
         "00000000000004c0"             # delay_ticks -2.5
+        "000000000000e83f"             # residual_lag_s 0.75
         "03000000")                    # transport_ticks 3
-    assert schema.encode_preview(rec) == golden and schema.PREVIEW_PAYLOAD_SIZE == len(golden) == 56
+    assert schema.encode_preview(rec) == golden and schema.PREVIEW_PAYLOAD_SIZE == len(golden) == 64
     back = schema.decode_preview(golden)
     assert back[:2] == rec[:2] and back[4:] == rec[4:] and back.preview_s == 0.25 and math.isnan(back.switch_velocity)
     assert isinstance(back, PreviewRecord)
@@ -82,13 +84,13 @@ def test_preview_round_trips_bit_for_bit_and_refuses_bad_input():
     for i in range(12):
         rec = preview(i)
         back = schema.decode_preview(schema.encode_preview(rec))
-        assert struct.pack("<QqddddI", *back) == struct.pack("<QqddddI", *rec)      # NaN, -0.0, subnormal kept
+        assert struct.pack("<QqdddddI", *back) == struct.pack("<QqdddddI", *rec)      # NaN, -0.0, subnormal kept
     good = schema.encode_preview(preview(4))
     for bad in (preview(4)._replace(transport_ticks=2**32), preview(4)._replace(transport_ticks=-1),
                 preview(4)._replace(tick=-1)):
         with pytest.raises(struct.error):
             schema.encode_preview(bad)
-    with pytest.raises(ValueError, match="56 bytes"):
+    with pytest.raises(ValueError, match="64 bytes"):
         schema.decode_preview(good[:-1])
     with pytest.raises(ValueError, match="header"):
         schema.decode_preview(b"\x01\x00\x00\x00" + good[4:])

@@ -1,0 +1,162 @@
+"""The controller step of #18 (docs/control.md, Eqns 14-17): preview_s auto, pairing by the
+target each command aimed at, no update while the switch moves, the switch's own horizon, the
+residual lag; and that logs of the earlier controller still replay as they ran."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import asdict
+
+import pytest
+
+from bowdend import config
+from bowdend.control import adaptive as ad
+from bowdend.control import modes
+from bowdend.control.reference import Reference
+from bowdend.drivers.sim import plant as pm
+from bowdend.errors import ConfigError
+from bowdend.log.metadata import rebuild
+from bowdend.runtime import build
+
+T = 1e-3
+Q = 2 * math.pi / 16384
+
+
+def cfg(*overrides: str) -> config.Config:
+    return config.override(config.load(None), ["controller.preview_s=auto", *overrides])
+
+
+def closed_loop(params: ad.ControllerParams, pp: pm.PlantParams, seconds: float, ref: Reference,
+                use_horizon: bool = True):
+    """The rig's timing (sample, then step the plant with the held command: transport 2)."""
+    ps = pm.initial_state(pp, 0.0)
+    st = ad.initial_state(params, round(ps.motor / Q) * Q)
+    held = ps.motor
+    rows = []
+    for k in range(int(seconds / T)):
+        y, x = round(ps.joint / Q) * Q, round(ps.motor / Q) * Q
+        ps = pm.step(pp, ps, held, T)
+        t = k * T
+        preview, switch = ad.horizon(params, st) if use_horizon else (params.delay_ticks * T,) * 2
+        r = ref.at(t)[0]
+        tgt, tv = ref.at(t + preview)
+        st, out = ad.step(params, st, ad.ControllerInput(r, tgt, tv, y, True, 0.0, x, True, ref.at(t + switch)[1]))
+        held = out.command
+        rows.append((out.error, out.flags, preview))
+    return st, rows
+
+
+def test_auto_is_the_default_and_a_number_still_fixes_it():
+    base = config.load(None)
+    assert config.ControllerConfig().preview_s == "auto"
+    assert build.controller_params(cfg()).lag is not None
+    fixed = build.controller_params(config.override(base, ["controller.preview_s=0.015"]))
+    assert fixed.lag is None and fixed.delay_ticks == 2 + 15
+
+
+@pytest.mark.parametrize("bad", ["fast", "-0.1", "2", "[0.01]"])
+def test_a_preview_that_is_neither_a_number_nor_auto_is_refused(bad):
+    with pytest.raises(ConfigError, match="preview_s"):
+        config.override(config.load(None), [f"controller.preview_s={bad}"])
+
+
+def test_params_round_trip_through_the_logs_metadata():
+    p = build.controller_params(cfg())
+    assert rebuild(ad.ControllerParams, asdict(p)) == p
+    old = {k: v for k, v in asdict(build.controller_params(config.load(None))).items()
+           if k in ("mode", "kappa", "gamma", "gamma_m", "sigma0", "m0_norm", "m_min", "m_max", "initial",
+                    "delay_ticks", "max_step", "command_lo", "command_hi", "tension_gain")}
+    again = rebuild(ad.ControllerParams, old)            # a log written before #18
+    assert not again.paired and again.lag is None and again.lead_share == 0.0
+
+
+def test_params_of_older_logs_step_exactly_as_before():
+    """With the fields #18 added at their defaults, step is the old arithmetic: no lag state, the
+    3-entry regressors, the switch at the target's velocity whatever switch_velocity says."""
+    p = dataclasses.replace(build.controller_params(config.load(None)), lag=None, transition=0.0, lead_share=0.0,
+                            residual_lo=0.0, residual_hi=0.0, gamma_delay=0.0)
+    assert not p.paired
+    st = ad.initial_state(p, 0.0)
+    a = b = st
+    for k in range(300):
+        inp = ad.ControllerInput(0.1 * math.sin(k * 0.01), 0.1 * math.sin((k + 12) * 0.01), 0.1 * math.cos(k * 0.01),
+                                 0.09 * math.sin((k - 3) * 0.01), True)
+        a, oa = ad.step(p, a, inp)
+        b, ob = ad.step(p, b, inp._replace(motor=5.0, motor_fresh=True, switch_velocity=-3.0))
+        assert oa == ob and a == b and len(a.history[-1]) == 3 and a.lag is None
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.006, 0.020])
+def test_the_preview_follows_the_drive_it_finds(tau):
+    p = build.controller_params(cfg())
+    pp = pm.PlantParams(drive_tau=tau)
+    st, rows = closed_loop(p, pp, 4.0, Reference("sine", 0.2, 0.5, 0.0))
+    assert rows[0][2] == pytest.approx(2 * T)            # it starts at the transport ticks
+    est = ad.lag_estimate(p, st)
+    assert est is not None
+    lag_s, n, d, residual = est
+    assert n == 2 and lag_s == pytest.approx(tau, abs=5e-4)
+    assert rows[-1][2] == pytest.approx(d * T, abs=1e-5)   # the preview is the delay in use
+    # the residual (the plant's 3 ms compliance, a fit's bias) stays within its bounds
+    assert p.residual_lo <= residual <= p.residual_hi
+
+
+def test_auto_beats_a_preview_left_at_zero_on_an_unseen_lag():
+    """The issue's complaint: with a 20 ms drive and no preview given, the lag looked like backlash."""
+    pp = pm.PlantParams(drive_tau=0.020, c_r90=0.1, c_l90=-0.1)
+    ref = Reference("triangle", 0.3, 0.8, 0.0)
+    auto, _ = closed_loop(build.controller_params(cfg()), pp, 20.0, ref)
+    zero = build.controller_params(config.override(config.load(None), ["controller.preview_s=0"]))
+    _, rows_zero = closed_loop(zero, pp, 20.0, ref, use_horizon=False)
+    _, rows_auto = closed_loop(build.controller_params(cfg()), pp, 20.0, ref)
+
+    def rmse(rows):
+        e = [r[0] for r in rows[len(rows) // 2:]]
+        return math.sqrt(sum(x * x for x in e) / len(e))
+    assert rmse(rows_auto) * 3 < rmse(rows_zero)
+    assert ad.lag_estimate(build.controller_params(cfg()), auto)[0] == pytest.approx(0.020, abs=1e-3)
+
+
+def test_no_update_from_a_regressor_whose_switch_was_moving():
+    """Eqn 15: the update at tick k uses the regressor of tick j = k − D only when the switch had
+    been still (and the command unlimited) for D ticks by then; elsewhere every fresh tick adapts."""
+    p = dataclasses.replace(build.controller_params(cfg()), lag=None, delay_ticks=2, residual_hi=0.0,
+                            residual_lo=0.0, lead_share=0.0)
+    pp = pm.PlantParams(kind="ideal", m=1.0, c_r=0.05, c_l=-0.05)
+    _, rows = closed_loop(p, pp, 6.0, Reference("triangle", 0.2, 0.5, 0.0), use_horizon=False)
+    flags = [r[1] for r in rows]
+    d = p.delay_ticks
+    moving = [k for k, f in enumerate(flags) if f & ad.RATE_LIMITED]
+    assert len(moving) > 20                              # the inverse crossed the band, rate limited
+    for j in moving:
+        for k in range(j + d, min(j + 2 * d, len(flags))):
+            assert flags[k] & ad.ADAPT_SKIPPED, (j, k)
+    near = set()
+    for j in moving:
+        near.update(range(j - 40, j + 2 * d + 40))      # the switch's own erf transition, around it
+    far = [k for k in range(10, len(flags)) if k not in near]
+    assert len(far) > 3000 and not any(flags[k] & ad.ADAPT_SKIPPED for k in far)
+
+
+def test_the_switch_leads_by_a_share_of_the_crossing():
+    p = build.controller_params(cfg("controller.rate_limit=5"))
+    st = ad.initial_state(p, 0.0)._replace(theta=(0.1, 1.0, -0.1))    # a 0.2 rad band: 40 ms at 5 rad/s
+    preview, switch = ad.horizon(p, st)
+    assert preview == pytest.approx(2 * T)
+    assert switch == pytest.approx(2 * T + p.lead_share * 0.2 / 5.0)
+    fixed = build.controller_params(config.load(None))          # the embedded default: preview_s 0.010
+    preview_f, switch_f = ad.horizon(fixed, ad.initial_state(fixed, 0.0)._replace(theta=(0.1, 1.0, -0.1)))
+    assert preview_f == pytest.approx(12 * T)
+    assert switch_f == pytest.approx(2 * T + fixed.lead_share * (0.2 / 10.0 + ad.LAG_SMEAR * 0.010))
+
+
+def test_modes_controller_exposes_horizon_and_lag_with_feedback_too():
+    c = build.controller(cfg("controller.feedback={kp: 0.1, ki: 5}"))
+    st = c.initial_state(c.params, 0.0)
+    assert c.horizon is not None and c.lag is not None
+    assert c.horizon(st)[0] == pytest.approx(2 * T)
+    assert c.lag(st)[1] == 2
+    rival = build.controller(config.override(config.load(None), ["controller.mode=bouc-wen"]))
+    assert rival.horizon is None and rival.lag is None
+    assert modes.carry_state(c, st) is st
