@@ -11,7 +11,7 @@ import sys
 from bowdend import config
 from bowdend.errors import UsageError
 from bowdend.signals import install as install_signals
-from bowdend.textfmt import number
+from bowdend.textfmt import delay_line, number
 
 __all__ = ["fmt_sci", "plain_text", "install_signals", "live_sinks", "load_config", "print_summary", "resolve_log_path"]
 
@@ -37,6 +37,7 @@ def print_summary(result, out=sys.stdout) -> None:
         f"tracking RMSE    {fmt_sci(e.rmse, ' rad')} (last half {fmt_sci(e.rmse_last_half, ' rad')})",
         f"peak error       {fmt_sci(e.peak, ' rad')} (last half {fmt_sci(e.peak_last_half, ' rad')})",
         f"estimates        m={est.m:.4f} c_r={est.c_r:+.4f} c_l={est.c_l:+.4f} rad",
+        *filter(None, [delay_line(getattr(result, "delay", None))]),
         f"step_ns          p50 {result.step_ns_p50:.0f}, p99 {result.step_ns_p99:.0f} "
         f"({result.prepared_ticks} of {result.running_ticks} tracking ticks prepared in the spin)",
         f"drive idle       {'yes' if result.drive_idle else 'NO'}",

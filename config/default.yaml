@@ -6,7 +6,7 @@ motor: {protocol: odrive, node_id: 1, rad_per_turn: 6.283185307}   # joint rad p
 joint: {protocol: cia406, node_id: 5, counts_per_rev: 16384}
 controller:
   mode: adaptive          # none | fixed | direct | adaptive | hysteresis | bouc-wen
-  preview_s: 0.010        # the simulated drive's position-loop lag
+  preview_s: auto         # the drive's lag, found online (a number fixes it: the sim drive's is 0.010)
 reference: {kind: sine, amplitude: 0.2, frequency: 0.5}
 safety:
   # With sim.schedule: inline (the default here) the simulated nodes answer before every

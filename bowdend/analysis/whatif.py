@@ -171,8 +171,10 @@ def _simulate(cfg: config.Config, params: ad.ControllerParams, plant: Any, ticks
         if k:
             motor, joint = plant.read()
         t = k * T
-        (ref, ref_v, tgt, tgt_v, _), _ = source.step(k, t, ())
-        state, out = step(params, state, Input(ref, tgt, tgt_v, joint, True))
+        preview, switch = ad.horizon(params, state)      # as the daemon asks (Eqns 8, 16)
+        (ref, ref_v, tgt, tgt_v, _), _ = source.step(k, t, (), preview if params.lag is not None else None)
+        sv = source.velocity_at(t + switch) if switch != preview else math.nan
+        state, out = step(params, state, Input(ref, tgt, tgt_v, joint, True, 0.0, motor, True, sv))
         plant.sync(out.command)
         th = state.theta
         for name, v in (("reference", ref), ("reference_velocity", ref_v), ("target", tgt),

@@ -60,7 +60,6 @@ class ControllerParams:
     # Added in #18; the defaults are the controller of older logs (they replay as they ran).
     period_s: float = 0.0                          # loop period T (the horizon's seconds)
     lag: lagmod.LagParams | None = None            # preview_s auto: D estimated online (Eqn 14)
-    transition: float = 0.0                        # ε: no update while ε < X_r < 1 − ε paired (Eqn 15)
     lead_share: float = 0.0                        # the switch leads by this share of the crossing time (Eqn 16)
     gamma_delay: float = 0.0                       # > 0: the gain is min(γ, gamma_delay/D) for the D in use
     lag_ticks: float = 0.0                         # the drive-lag part of a fixed D (preview_s · rate)
@@ -75,7 +74,7 @@ class ControllerParams:
     @property
     def paired(self) -> bool:
         """Each regressor keeps the target it aimed at, and the update pairs by it (#18)."""
-        return self.lag is not None or self.transition > 0.0
+        return self.lag is not None or self.lead_share > 0.0
 
     @property
     def ring(self) -> int:
@@ -90,7 +89,7 @@ class ControllerState(NamedTuple):
     command: float                                  # v sent at the previous tick
     side: float                                     # X_r of the previous tick
     # ω of the last D commands, oldest first; with params.paired each entry is
-    # (X_r, −v, X_l, target aimed at, ticks since the switch last moved, its velocity)
+    # (X_r, −v, X_l, the target it aimed at, that target's velocity)
     history: tuple[tuple[float, ...], ...]
     lag: lagmod.LagState | None = None              # the drive's lag estimate (params.lag)
     residual: float = 0.0                           # Θ̂₄, s: the lag beyond the drive's (Eqn 17)
@@ -262,7 +261,7 @@ def adapt_residual(params: ControllerParams, theta: tuple[float, float, float], 
     Θ̂₄', flags); Θ̂ is kept when the result is not finite. ``floor``: Θ̂₄ never takes the total
     delay below the transport ticks."""
     t1, t2, t3 = theta
-    w1, w2, w3, w4 = entry[0], entry[1], entry[2], entry[5]
+    w1, w2, w3, w4 = entry[0], entry[1], entry[2], entry[4]
     g = gamma * error / (1.0 + w1 * w1 + w2 * w2 + w3 * w3 + w4 * w4)
     s = sigma(params, math.sqrt(t1 * t1 + t2 * t2 + t3 * t3))
     n1 = t1 - g * w1 - s * t1
@@ -281,8 +280,8 @@ def adapt_residual(params: ControllerParams, theta: tuple[float, float, float], 
 def _step_paired(params: ControllerParams, state: ControllerState,
                  inp: ControllerInput) -> tuple[ControllerState, ControllerOutput]:
     """The step of #18 (docs/control.md, Eqns 14-17): the lag estimated from the motor, each
-    error paired with the target its command aimed at, no update from a regressor whose
-    switch was moving (or whose command the limits cut) within the last D ticks."""
+    error paired with the target its command aimed at, the residual lag adapted with Θ̂, the
+    side switch at its own horizon."""
     error = inp.joint - inp.reference
     flags = 0
     theta = state.theta
@@ -307,7 +306,7 @@ def _step_paired(params: ControllerParams, state: ControllerState,
         if inp.joint_fresh and n >= d:
             entry = history[n - d]
             aimed = inp.joint - entry[3]
-            if math.isfinite(aimed) and (params.transition <= 0.0 or entry[4] >= d):
+            if math.isfinite(aimed):
                 gamma = min(params.gamma, params.gamma_delay / d_float) if params.gamma_delay > 0.0 else params.gamma
                 if params.residual_hi > params.residual_lo and lag is not None:
                     floor = (lag.n - lagmod.delay_ticks(lag)) * params.period_s
@@ -320,10 +319,7 @@ def _step_paired(params: ControllerParams, state: ControllerState,
     x_r, command, limited = _command(params, state, theta, inp, velocity)
     flags |= limited
 
-    eps = params.transition
-    moving = limited or (eps > 0.0 and eps < x_r < 1.0 - eps)
-    settled = 0 if moving else (history[-1][4] + 1 if n else 0)
     history = history[1:] if n >= params.ring else history
-    history = history + ((x_r, -command, 1.0 - x_r, inp.target, settled, inp.target_velocity),)
+    history = history + ((x_r, -command, 1.0 - x_r, inp.target, inp.target_velocity),)
     return (ControllerState(theta, command, x_r, history, lag, residual),
             ControllerOutput(command, error, flags))

@@ -418,6 +418,14 @@ class Axis:
                                  NAN if mp is None else mp, NAN if jp is None else jp, err,
                                  m, c_r, c_l, late_ns, step_ns, int(flags), int(phase))
 
+    def delay(self) -> dict[str, Any]:
+        """The preview in use and, with preview_s auto, what it is made of (status, summary)."""
+        if self.ctrl is None or self.controller.lag is None or (est := self.controller.lag(self.ctrl)) is None:
+            return {"preview_s": self.preview_s, "estimated": False}
+        lag_s, n, d, residual = est
+        return {"preview_s": d * self.period_s, "estimated": True, "transport_ticks": n, "drive_lag_s": lag_s,
+                "residual_lag_s": residual}
+
     def preview_record(self, tick: int, t_ns: int) -> schema.PreviewRecord | None:
         """This RUNNING tick's preview and the lag estimate after its step (None: not RUNNING, or
         a controller without either)."""

@@ -34,7 +34,6 @@ EXTRAPOLATE_S = 0.02              # how long a stream's newest setpoint is extra
 KAPPA_TIMES_PEAK_VELOCITY = 90.0   # docs/control.md, Eqn 3: κ·θ̇_max ≈ 60–120
 
 
-TRANSITION = 0.02     # docs/control.md, Eqn 15: no update while the paired switch is within ε of a side's 0/1
 RESIDUAL_S = (-0.02, 0.05)   # docs/control.md, Eqn 17: the lag beyond the drive's, bounds (s)
 LEAD_SHARE = 1 / 3    # docs/control.md, Eqn 16: a third of the crossing's hold before the reference turns
 
@@ -115,8 +114,8 @@ def controller_params(cfg: Config, peak: float | None = None) -> ad.ControllerPa
         max_step=c.rate_limit / cfg.loop.rate_hz,
         command_lo=cfg.safety.motor_limits[0] if cfg.safety.motor_limits else -math.inf,
         command_hi=cfg.safety.motor_limits[1] if cfg.safety.motor_limits else math.inf,
-        tension_gain=c.tension_gain, period_s=cfg.period_s, lag=lag, transition=TRANSITION,
-        lead_share=LEAD_SHARE, gamma_delay=2.0 if c.gamma is None else 0.0,
+        tension_gain=c.tension_gain, period_s=cfg.period_s, lag=lag, lead_share=LEAD_SHARE,
+        gamma_delay=2.0 if c.gamma is None else 0.0,
         lag_ticks=0.0 if lag is not None else float(c.preview_s) * cfg.loop.rate_hz,
         residual_lo=RESIDUAL_S[0] if lag is not None else 0.0, residual_hi=RESIDUAL_S[1] if lag is not None else 0.0)
 

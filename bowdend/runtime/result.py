@@ -55,6 +55,7 @@ class RunResult:
     reference: str = ""         # the reference kind (at the end, after any change)
     setpoints: dict[str, Any] = field(default_factory=dict)   # a stream's counters (bowdend.runtime.inputs)
     changes: list[dict] = field(default_factory=list)         # changes made at run time: tick, key, old, new
+    delay: dict[str, Any] = field(default_factory=dict)       # the preview and its estimate (Axis.delay)
 
     @property
     def exit_code(self) -> int:

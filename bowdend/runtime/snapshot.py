@@ -38,7 +38,7 @@ def status(d: Any) -> dict:
         "bus_errors": d._io_total("bus_errors"), "unknown_frames": d._io_total("unknown"),
         "send_errors": d._io_total("send_errors"), "realtime_refused": list(r.realtime_refused),
         "reference": d.axis.live_cfg.reference.kind, "setpoints": d.inputs.counts(),
-        "changes": list(d.inputs.events[-20:]),
+        "changes": list(d.inputs.events[-20:]), "delay": d.axis.delay(),
     }
 
 
@@ -52,6 +52,7 @@ def finish(d: Any) -> None:
     d.inputs.close()
     r.errors = d.axis.stats.summary()
     r.estimates = Backlash(*d.axis.estimates())
+    r.delay = d.axis.delay()
     t = d._io_total
     r.malformed, r.bus_errors, r.unknown_frames = t("malformed"), t("bus_errors"), t("unknown")
     r.send_errors, r.receive_errors = t("send_errors"), t("receive_errors")

@@ -17,6 +17,7 @@ from bowdend.errors import DaemonError, UsageError
 from bowdend.service.pidfile import holder, pid_path
 from bowdend.service.paths import EXIT_OK, EXIT_FAULT, _not_running, socket_path
 from bowdend.service.start import cmd_start
+from bowdend.textfmt import delay_line
 from bowdend.textfmt import number as _fmt
 
 
@@ -44,6 +45,7 @@ def format_status(reply: dict) -> str:
         f"step_ns          p50 {_fmt(st.get('step_ns_p50'), '.0f')}, p99 {_fmt(st.get('step_ns_p99'), '.0f')}",
         f"estimates        m={_fmt(st.get('m'), '.4f')} c_r={_fmt(st.get('c_r'), '+.4f')} "
         f"c_l={_fmt(st.get('c_l'), '+.4f')} rad",
+        *filter(None, [delay_line(st.get("delay"))]),
         f"RMSE last 10 s   {_fmt(st.get('rmse_10s'), '.3e', ' rad')}",
         f"faults           {st.get('fault') or 'none'}",
         f"log              {st.get('log') or '(none)'}",

@@ -1,6 +1,6 @@
 """The controller step of #18 (docs/control.md, Eqns 14-17): preview_s auto, pairing by the
-target each command aimed at, no update while the switch moves, the switch's own horizon, the
-residual lag; and that logs of the earlier controller still replay as they ran."""
+target each command aimed at, the switch's own horizon, the residual lag; and that logs of the
+earlier controller still replay as they ran."""
 
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def closed_loop(params: ad.ControllerParams, pp: pm.PlantParams, seconds: float,
 
 def test_auto_is_the_default_and_a_number_still_fixes_it():
     base = config.load(None)
-    assert config.ControllerConfig().preview_s == "auto"
+    assert config.ControllerConfig().preview_s == "auto" and base.controller.preview_s == "auto"
     assert build.controller_params(cfg()).lag is not None
     fixed = build.controller_params(config.override(base, ["controller.preview_s=0.015"]))
     assert fixed.lag is None and fixed.delay_ticks == 2 + 15
@@ -74,7 +74,7 @@ def test_params_round_trip_through_the_logs_metadata():
 def test_params_of_older_logs_step_exactly_as_before():
     """With the fields #18 added at their defaults, step is the old arithmetic: no lag state, the
     3-entry regressors, the switch at the target's velocity whatever switch_velocity says."""
-    p = dataclasses.replace(build.controller_params(config.load(None)), lag=None, transition=0.0, lead_share=0.0,
+    p = dataclasses.replace(build.controller_params(config.load(None)), lag=None, lead_share=0.0,
                             residual_lo=0.0, residual_hi=0.0, gamma_delay=0.0)
     assert not p.paired
     st = ad.initial_state(p, 0.0)
@@ -118,34 +118,13 @@ def test_auto_beats_a_preview_left_at_zero_on_an_unseen_lag():
     assert ad.lag_estimate(build.controller_params(cfg()), auto)[0] == pytest.approx(0.020, abs=1e-3)
 
 
-def test_no_update_from_a_regressor_whose_switch_was_moving():
-    """Eqn 15: the update at tick k uses the regressor of tick j = k − D only when the switch had
-    been still (and the command unlimited) for D ticks by then; elsewhere every fresh tick adapts."""
-    p = dataclasses.replace(build.controller_params(cfg()), lag=None, delay_ticks=2, residual_hi=0.0,
-                            residual_lo=0.0, lead_share=0.0)
-    pp = pm.PlantParams(kind="ideal", m=1.0, c_r=0.05, c_l=-0.05)
-    _, rows = closed_loop(p, pp, 6.0, Reference("triangle", 0.2, 0.5, 0.0), use_horizon=False)
-    flags = [r[1] for r in rows]
-    d = p.delay_ticks
-    moving = [k for k, f in enumerate(flags) if f & ad.RATE_LIMITED]
-    assert len(moving) > 20                              # the inverse crossed the band, rate limited
-    for j in moving:
-        for k in range(j + d, min(j + 2 * d, len(flags))):
-            assert flags[k] & ad.ADAPT_SKIPPED, (j, k)
-    near = set()
-    for j in moving:
-        near.update(range(j - 40, j + 2 * d + 40))      # the switch's own erf transition, around it
-    far = [k for k in range(10, len(flags)) if k not in near]
-    assert len(far) > 3000 and not any(flags[k] & ad.ADAPT_SKIPPED for k in far)
-
-
 def test_the_switch_leads_by_a_share_of_the_crossing():
     p = build.controller_params(cfg("controller.rate_limit=5"))
     st = ad.initial_state(p, 0.0)._replace(theta=(0.1, 1.0, -0.1))    # a 0.2 rad band: 40 ms at 5 rad/s
     preview, switch = ad.horizon(p, st)
     assert preview == pytest.approx(2 * T)
     assert switch == pytest.approx(2 * T + p.lead_share * 0.2 / 5.0)
-    fixed = build.controller_params(config.load(None))          # the embedded default: preview_s 0.010
+    fixed = build.controller_params(config.override(config.load(None), ["controller.preview_s=0.010"]))
     preview_f, switch_f = ad.horizon(fixed, ad.initial_state(fixed, 0.0)._replace(theta=(0.1, 1.0, -0.1)))
     assert preview_f == pytest.approx(12 * T)
     assert switch_f == pytest.approx(2 * T + fixed.lead_share * (0.2 / 10.0 + ad.LAG_SMEAR * 0.010))
@@ -160,3 +139,22 @@ def test_modes_controller_exposes_horizon_and_lag_with_feedback_too():
     rival = build.controller(config.override(config.load(None), ["controller.mode=bouc-wen"]))
     assert rival.horizon is None and rival.lag is None
     assert modes.carry_state(c, st) is st
+
+
+@pytest.mark.parametrize("tau, residual", [(0.0, 0.0), (0.010, 0.0), (0.010, 0.004), (0.020, -0.003)])
+def test_the_error_is_paired_with_the_target_aimed_at_round_d_ticks_ago(tau, residual):
+    """Eqn 4 with the estimated D: the entry of tick k − round(D̂) is the one whose target the error
+    is taken against (a joint exactly there moves no estimate; one tick off, it does)."""
+    from bowdend.control import lag as lagmod
+    p = build.controller_params(cfg())
+    beta = lagmod.beta_of_lag(tau, T)
+    st = ad.initial_state(p, 0.0)
+    st = st._replace(lag=st.lag._replace(beta=beta, n=2), residual=residual,
+                     history=tuple((1.0, -0.01 * j, 0.0, 0.01 * j, 0.5) for j in range(p.ring)))
+    d = round(lagmod.delay_ticks(st.lag) + residual / T)
+    aimed = st.history[len(st.history) - d][3]
+    for joint, moves in ((aimed, False), (aimed + 0.01, True)):
+        inp = ad.ControllerInput(0.0, 0.0, 0.5, joint, True)            # motor not fresh: D̂ stays
+        new, out = ad.step(p, st, inp)
+        assert (new.theta != st.theta) == moves
+        assert not out.flags & ad.ADAPT_SKIPPED
