@@ -86,6 +86,7 @@ class VerifyResult:
     stream: Any = None                          # verify_stream.StreamCheck of a streamed reference
     continued_from: str | None = None           # the file whose final controller state this one continues
     final_state: Any = field(default=None, repr=False)     # the mode's state after the last tick
+    lag_checked: bool = False                   # the /bowdend/preview estimate was re-run and compared too
 
     @property
     def ok(self) -> bool:
@@ -99,8 +100,9 @@ class VerifyResult:
         stream = f"\n{self.stream.describe()}" if self.stream else ""
         if self.mismatch is None:
             cont = f", continuing the controller state of {self.continued_from}" if self.continued_from else ""
+            lag = ", the lag estimate and the preview" if self.lag_checked else ""
             return (f"verify: OK, {self.checked} RUNNING ticks re-run ({self.mode}{cont}): command, error, "
-                    f"estimates and controller flags identical bit for bit" + stream)
+                    f"estimates{lag} and controller flags identical bit for bit" + stream)
         return (f"verify: FAILED, {self.differing} of {self.checked} RUNNING ticks differ; "
                 + self.mismatch.describe() + stream)
 
@@ -305,6 +307,7 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
         for k, name in enumerate(LAG_COMPARED):
             again[name] = lg[:, k]
             col[name] = np.array(pv[name], dtype=np.float64)
+        result.lag_checked = True
     bad = np.zeros(len(run), dtype=bool)
     for name, values in again.items():
         bad |= values.view(np.int64) != np.ascontiguousarray(col[name], dtype=np.float64).view(np.int64)

@@ -78,3 +78,19 @@ def test_watch_ends_when_the_daemon_stops_or_goes(tmp_path):
 def test_watch_with_nothing_running_says_so(tmp_path):
     with pytest.raises(NotRunning):
         watch(tmp_path / "none.sock", interval=0.01, count=2, console=_console())
+
+
+def test_watch_and_status_show_the_preview_and_its_estimate(tmp_path):
+    from bowdend.service.commands import format_status
+    delay = {"preview_s": 0.0281, "estimated": True, "transport_ticks": 2, "drive_lag_s": 0.0199,
+             "residual_lag_s": 0.0066}
+    sock = tmp_path / "b.sock"
+    FakeDaemon(sock, [_st(0, delay=delay)]).start()
+    con = _console()
+    assert watch(sock, interval=0.01, count=1, console=con) == 1
+    out = con.file.getvalue()
+    text = format_status({"ok": True, "pid": 1, "status": _st(0, delay=delay)})
+    for shown in (out, text):
+        assert "28.1 ms (auto)" in shown and "drive lag 19.9 ms" in shown and "residual +6.6 ms" in shown
+    fixed = format_status({"ok": True, "pid": 1, "status": _st(0, delay={"preview_s": 0.012, "estimated": False})})
+    assert "12.0 ms (controller.preview_s fixed)" in fixed
