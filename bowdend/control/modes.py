@@ -9,13 +9,15 @@ models).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from bowdend.control import adaptive as ad
 from bowdend.control import boucwen as bw
 from bowdend.control import feedback as fbk
 from bowdend.control import hysteresis as hy
+from bowdend.control import lag as lagmod
 from bowdend.control.backlash import Backlash
 
 ADAPTIVE_FAMILY = ("none", "fixed", "direct", "adaptive")
@@ -36,6 +38,8 @@ class Controller:
     horizon: Callable[[Any], tuple[float, float]] | None = None
     # the lag estimate in the state: (τ̂ s, transport ticks, D ticks, residual s), None without one
     lag: Callable[[Any], tuple[float, int, float, float] | None] | None = None
+    lag_params: lagmod.LagParams | None = None   # a rival mode's own estimate (with_lag), for the metadata
+    lag_gamma: float = 0.0                        # with_lag's gamma_delay
 
 
 def adaptive_family(params: ad.ControllerParams, feedback: fbk.FeedbackParams) -> Controller:
@@ -60,6 +64,61 @@ def bouc_wen(params: bw.BoucWenParams) -> Controller:
                       params.delay_ticks, params.feedback)
 
 
+class LagWrapped(NamedTuple):
+    """A rival mode's state with the drive-lag estimate beside it (with_lag)."""
+    inner: Any
+    lag: lagmod.LagState
+    commands: tuple[float, ...]        # the commands sent, newest first (the estimate's input)
+
+
+def with_lag(ctrl: Controller, lp: lagmod.LagParams, gamma_delay: float = 0.0) -> Controller:
+    """``ctrl`` (hysteresis, bouc-wen: modes without Eqns 14-17) with preview_s auto: the drive's
+    lag estimated from the motor as the adaptive family does (Eqn 14), the preview and the
+    mode's own pairing set to the D it gives, round(D̂) ticks (the mode's regressor ring is
+    trimmed to it; with ``gamma_delay`` > 0 an adapting mode's γ is min(γ, gamma_delay/D), as the
+    adaptive family's). No residual lag, no switch horizon: those are the adaptive law's."""
+    depth = lp.transports[-1]
+    by_d: dict[int, Any] = {}
+
+    def params_for(params: Any, d: int) -> Any:
+        got = by_d.get(d)
+        if got is None or got[0] is not params:
+            changes: dict[str, Any] = {"delay_ticks": d}
+            if gamma_delay > 0.0 and hasattr(params, "gamma"):
+                changes["gamma"] = min(params.gamma, gamma_delay / d)
+            got = by_d[d] = (params, replace(params, **changes))
+        return got[1]
+
+    def init(params: Any, motor: float) -> LagWrapped:
+        return LagWrapped(ctrl.initial_state(params, motor), lagmod.initial(lp), ())
+
+    def step(params: Any, s: LagWrapped, inp: ad.ControllerInput) -> tuple[LagWrapped, ad.ControllerOutput]:
+        lag = s.lag
+        if not inp.motor_fresh:
+            lag = lag._replace(x_prev=math.nan)
+        elif len(s.commands) >= depth:
+            lag = lagmod.update(lp, lag, inp.motor, s.commands)
+        else:
+            lag = lag._replace(x_prev=inp.motor)
+        d = max(1, round(lagmod.delay_ticks(lag)))
+        inner = s.inner
+        history = getattr(inner, "history", None)
+        if history is not None and len(history) > d:
+            inner = replace(inner, history=history[len(history) - d:])
+        inner, out = ctrl.step(params_for(params, d), inner, inp)
+        return LagWrapped(inner, lag, ((out.command,) + s.commands)[:depth]), out
+
+    def horizon(s: LagWrapped) -> tuple[float, float]:
+        preview = lagmod.delay_ticks(s.lag) * lp.period_s
+        return preview, preview
+
+    def estimate(s: LagWrapped) -> tuple[float, int, float, float]:
+        return lagmod.drive_lag_s(s.lag, lp.period_s), s.lag.n, lagmod.delay_ticks(s.lag), 0.0
+
+    return replace(ctrl, initial_state=init, step=step, estimates=lambda s: ctrl.estimates(s.inner),
+                   horizon=horizon, lag=estimate, lag_params=lp, lag_gamma=gamma_delay)
+
+
 def make(mode: str, base: ad.ControllerParams, feedback: fbk.FeedbackParams,
          hysteresis_model: hy.HysteresisModel | None = None, bouc_wen_shape: dict | None = None) -> Controller:
     """The controller for ``mode``; ``base`` carries the shared settings (delay, rate and
@@ -71,14 +130,16 @@ def make(mode: str, base: ad.ControllerParams, feedback: fbk.FeedbackParams,
     if mode == "hysteresis":
         if hysteresis_model is None:
             raise ValueError("mode hysteresis needs controller.hysteresis (from `bowdend identify --model hysteresis`)")
-        return hysteresis(hy.HysteresisParams(model=hysteresis_model, **common))
-    if mode == "bouc-wen":
+        rival = hysteresis(hy.HysteresisParams(model=hysteresis_model, **common))
+    elif mode == "bouc-wen":
         shape = dict(bouc_wen_shape or {})
         m, c_r, c_l = Backlash.from_theta(base.initial)
         kw_min = shape.get("kw_min", 1e-3)
-        return bouc_wen(bw.BoucWenParams(initial=bw.from_backlash(m, c_r, c_l, kw_min), gamma=base.gamma,
-                                         **shape, **common))
-    raise ValueError(f"unknown controller mode {mode!r}")
+        rival = bouc_wen(bw.BoucWenParams(initial=bw.from_backlash(m, c_r, c_l, kw_min), gamma=base.gamma,
+                                          **shape, **common))
+    else:
+        raise ValueError(f"unknown controller mode {mode!r}")
+    return with_lag(rival, base.lag, base.gamma_delay) if base.lag is not None else rival
 
 
 def carry_state(new: Controller, state: Any) -> Any:
@@ -95,4 +156,4 @@ def carry_state(new: Controller, state: Any) -> Any:
     return state
 
 
-__all__ = ["ADAPTIVE_FAMILY", "MODES", "Controller", "carry_state", "make", "replace"]
+__all__ = ["ADAPTIVE_FAMILY", "MODES", "Controller", "LagWrapped", "carry_state", "make", "replace", "with_lag"]

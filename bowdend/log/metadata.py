@@ -10,6 +10,7 @@ Keys (all values are strings, as MCAP metadata wants):
                        ``HysteresisParams`` or ``BoucWenParams``); infinities spelled
                        ``"inf"``/``"-inf"`` so they round-trip (``max_step: inf`` = no limit)
 ``controller_feedback`` JSON of the ``FeedbackParams``, only with joint feedback on
+``controller_lag``     JSON {params: LagParams, gamma_delay}: a rival mode with preview_s auto
 ``period_s``           ``repr`` of the loop period, s
 ``initial_command``    ``hold``: the controller starts from the command held while enabling
 
@@ -35,6 +36,7 @@ from bowdend.control import boucwen as bw
 from bowdend.control import feedback as fbk
 from bowdend.control import hysteresis as hy
 from bowdend.control import modes
+from bowdend.control.lag import LagParams
 from bowdend.errors import UsageError
 from bowdend.log.jsonsafe import jsonable
 from bowdend.log.reader import TickTable
@@ -45,7 +47,7 @@ __all__ = ["KEYS", "PARAMS_OF_MODE", "written", "metadata_of", "mode_of", "mode_
 
 #: Every key :func:`written` may write (``controller_feedback`` only with feedback on).
 KEYS = ("version", "config", "config_source", "controller_mode", "controller", "period_s",
-        "initial_command", "controller_feedback")
+        "initial_command", "controller_feedback", "controller_lag")
 #: The params dataclass each non-backlash mode logs in its ``controller`` metadata.
 PARAMS_OF_MODE: dict[str, type] = {"hysteresis": hy.HysteresisParams, "bouc-wen": bw.BoucWenParams}
 
@@ -53,7 +55,7 @@ PARAMS_OF_MODE: dict[str, type] = {"hysteresis": hy.HysteresisParams, "bouc-wen"
 # ------------------------------------------------------------------------- written
 
 def written(*, config_text: str, config_source: str, period_s: float, mode: str, params: Any,
-            feedback: fbk.FeedbackParams | None = None) -> dict[str, str]:
+            feedback: fbk.FeedbackParams | None = None, lag: Any = None, lag_gamma: float = 0.0) -> dict[str, str]:
     """The metadata of a run: ``params`` is the mode's resolved params dataclass (what
     ``replay --verify`` re-runs), ``feedback`` the joint-feedback gains (logged when active)."""
     meta = {"version": __version__, "config": config_text, "config_source": config_source,
@@ -63,6 +65,8 @@ def written(*, config_text: str, config_source: str, period_s: float, mode: str,
             "initial_command": "hold"}
     if feedback is not None and feedback.active:
         meta["controller_feedback"] = _json(feedback)
+    if lag is not None:       # a rival mode with preview_s auto (modes.with_lag)
+        meta["controller_lag"] = json.dumps({"params": jsonable(asdict(lag), "text"), "gamma_delay": lag_gamma})
     return meta
 
 
@@ -208,10 +212,22 @@ def controller_from_metadata(meta: Mapping[str, str]) -> modes.Controller:
             if meta.get("controller_feedback"):
                 feedback = rebuild(fbk.FeedbackParams, _feedback_json(meta), "controller_feedback")
             return modes.adaptive_family(params, feedback)
+        rival = None
         if mode == "hysteresis":
-            return modes.hysteresis(rebuild(hy.HysteresisParams, raw))
-        if mode == "bouc-wen":
-            return modes.bouc_wen(rebuild(bw.BoucWenParams, raw))
+            rival = modes.hysteresis(rebuild(hy.HysteresisParams, raw))
+        elif mode == "bouc-wen":
+            rival = modes.bouc_wen(rebuild(bw.BoucWenParams, raw))
+        if rival is not None:
+            if not meta.get("controller_lag"):
+                return rival
+            try:
+                lag = json.loads(meta["controller_lag"])
+            except json.JSONDecodeError as exc:
+                raise UsageError(f"the log's 'controller_lag' metadata is not JSON: {exc}") from None
+            if not isinstance(lag, dict) or not isinstance(lag.get("params"), dict):
+                raise UsageError("the log's 'controller_lag' metadata is not an object with params")
+            return modes.with_lag(rival, rebuild(LagParams, lag["params"], "controller_lag"),
+                                  float(lag.get("gamma_delay", 0.0)))
     except UsageError as exc:
         raise UsageError(f"{exc}{version}") from None
     raise UsageError(f"this log ran controller.mode {mode!r}, which this bowdend does not know{version}")

@@ -92,7 +92,8 @@ def log_metadata(cfg: Config, controller: Any) -> dict[str, str]:
     params = getattr(controller, "params", controller)
     mode = getattr(controller, "mode", None) or params.mode.value
     return written(config_text=cfg.text, config_source=cfg.source, period_s=cfg.period_s, mode=mode,
-                   params=params, feedback=getattr(controller, "feedback", None))
+                   params=params, feedback=getattr(controller, "feedback", None),
+                   lag=getattr(controller, "lag_params", None), lag_gamma=getattr(controller, "lag_gamma", 0.0))
 
 
 def controller_detail(controller: Any) -> dict[str, str]:
@@ -101,6 +102,8 @@ def controller_detail(controller: Any) -> dict[str, str]:
     params = getattr(controller, "params", controller)
     mode = getattr(controller, "mode", None) or params.mode.value
     meta = written(config_text="", config_source="", period_s=0.0, mode=mode, params=params,
-                   feedback=getattr(controller, "feedback", None))
+                   feedback=getattr(controller, "feedback", None), lag=getattr(controller, "lag_params", None),
+                   lag_gamma=getattr(controller, "lag_gamma", 0.0))
     return {"controller_mode": meta["controller_mode"], "controller": meta["controller"],
-            "controller_feedback": meta.get("controller_feedback", "")}
+            "controller_feedback": meta.get("controller_feedback", ""),
+            "controller_lag": meta.get("controller_lag", "")}

@@ -271,6 +271,56 @@ def summary(rows: list[dict[str, Any]], modes: tuple[str, ...]) -> list[str]:
     return lines
 
 
+# issue 18's acceptance for adaptive with the defaults: every plant, and the median over them
+TARGETS = {"rmse_every": 25.0, "peak_every": 6.0, "rmse_median": 50.0, "peak_median": 12.0}
+
+
+def acceptance(rows: list[dict[str, Any]], mode: str = "adaptive") -> list[dict[str, Any]]:
+    """The four targets of issue 18 for ``mode``: measured value, whether it holds, the plants short."""
+    rr = {r["plant"]: r["rmse_ratio"] for r in rows if r["mode"] == mode}
+    pr = {r["plant"]: r["peak_ratio"] for r in rows if r["mode"] == mode}
+    if not rr:
+        return []
+    out = []
+    for what, ratios, every, median in (("RMSE", rr, TARGETS["rmse_every"], TARGETS["rmse_median"]),
+                                        ("peak", pr, TARGETS["peak_every"], TARGETS["peak_median"])):
+        vals = [v if math.isfinite(v) else 0.0 for v in ratios.values()]
+        short = sorted(k for k, v in ratios.items() if not v >= every)
+        out.append({"target": f"{mode} {what} ratio vs none >= {every:g}x on every plant",
+                    "value": f"min {min(vals):.1f}x" + (f" (short: {', '.join(short)})" if short else ""),
+                    "holds": not short})
+        out.append({"target": f"{mode} {what} ratio vs none, median >= {median:g}x",
+                    "value": f"{statistics.median(vals):.1f}x", "holds": statistics.median(vals) >= median})
+    return out
+
+
+def run(quick: bool = False, log: Any = print) -> dict[str, Any]:
+    """For tests.bench.run_all: every plant, modes none and adaptive (``quick``: 20 s runs)."""
+    duration = 20.0 if quick else pm.DURATION_S
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        parts = list(ex.map(bench_plant, pm.PLANTS, [("none", "adaptive")] * len(pm.PLANTS),
+                            [duration] * len(pm.PLANTS)))
+    rows = [r for part in parts for r in part]
+    log(table(rows))
+    return {"duration": duration, "rows": _clean(rows), "wall_s": time.perf_counter() - t0}
+
+
+def rows(res: dict[str, Any]) -> list[dict[str, Any]]:
+    from tests.bench import common
+    rs = [{**r, "rmse_ratio": r["rmse_ratio"] if r["rmse_ratio"] is not None else math.nan,
+           "peak_ratio": r["peak_ratio"] if r["peak_ratio"] is not None else math.nan} for r in res["rows"]]
+    line = summary(rs, ("none", "adaptive"))
+    return [{"bench": "plants", "what": f"{res['duration']:g} s per run, {len(pm.PLANTS)} plants: " + "; ".join(line),
+             "value": "see results", "loadavg": common.loadavg()}]
+
+
+def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
+    rs = [{**r, "rmse_ratio": r["rmse_ratio"] if r["rmse_ratio"] is not None else math.nan,
+           "peak_ratio": r["peak_ratio"] if r["peak_ratio"] is not None else math.nan} for r in res["rows"]]
+    return acceptance(rs)
+
+
 def _clean(x: Any) -> Any:
     """NaN and inf as null: the JSON stays strict."""
     if isinstance(x, float):
@@ -313,7 +363,8 @@ def main(argv: list[str] | None = None) -> int:
             f"(tests/bench/plants.py); controllers from build.controller with a config that sets only "
             f"controller.mode; controller API: {api()}; {wall:.0f} s wall")
     notes = [f"{r['plant']} {r['mode']}: {r['note']}" for r in rows if r.get("note")]
-    text = "\n".join([head, "", table(rows), "", *notes, *summary(rows, modes)])
+    goals = [f"target: {t['target']}: {t['value']} -> {'holds' if t['holds'] else 'SHORT'}" for t in acceptance(rows)]
+    text = "\n".join([head, "", table(rows), "", *notes, *summary(rows, modes), "", *goals])
     print(text)
     if args.md:
         with open(args.md, "w", encoding="utf-8") as f:

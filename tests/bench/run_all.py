@@ -18,6 +18,8 @@ Benches (each also runs alone: ``python -m tests.bench.bench_<name> --help``):
   rig_modes bench_rig_modes every controller mode with/without joint feedback on the simulated
                            rig at 90°, 180° and 90°→180° (extended Table 1; 36 runs of 20 s,
                            --quick 6 s); rows from bowdend.analysis.compare.row like replay --compare
+  plants    bench_plants   none vs adaptive with a new user's defaults on 16 simulated plants
+                           (issue 18; 40 s runs, --quick 20 s); the acceptance as targets
 
 Every result carries ``os.getloadavg()`` at its start: the machine is shared. Timings
 are medians of ≥ 3 runs (1 with --quick). Nothing here asserts timing.
@@ -36,7 +38,8 @@ from pathlib import Path
 
 from tests.bench import common
 
-ORDER = ("busload", "timing", "timing_fifo", "tick", "floor", "logging", "profile", "memory", "rig_modes")
+ORDER = ("busload", "timing", "timing_fifo", "tick", "floor", "logging", "profile", "memory", "rig_modes",
+         "plants")
 
 
 def _log(msg: str) -> None:
@@ -44,7 +47,7 @@ def _log(msg: str) -> None:
 
 
 def run(quick: bool, only: tuple[str, ...]) -> dict:
-    from tests.bench import (bench_busload, bench_floor, bench_logging, bench_memory, bench_profile,
+    from tests.bench import (bench_busload, bench_floor, bench_logging, bench_memory, bench_plants, bench_profile,
                              bench_rig_modes, bench_tick, bench_timing)
     common.quiet_events()
     res: dict = {"header": common.header(), "quick": quick, "results": {}, "errors": {},
@@ -82,6 +85,8 @@ def run(quick: bool, only: tuple[str, ...]) -> dict:
                 R[name] = bench_profile.run(quick, log=_log)
             elif name == "rig_modes":
                 R[name] = bench_rig_modes.run(quick, log=_log)
+            elif name == "plants":
+                R[name] = bench_plants.run(quick, log=_log)
             R[name]["elapsed_s"] = time.monotonic() - t0
         except Exception:  # noqa: BLE001 - one broken bench must not lose the others
             res["errors"][name] = traceback.format_exc()
@@ -89,7 +94,8 @@ def run(quick: bool, only: tuple[str, ...]) -> dict:
     emb = R.get("tick", {}).get("embedded")
     for name, mod in (("timing", bench_timing), ("timing_fifo", bench_timing), ("tick", bench_tick),
                       ("floor", bench_floor), ("logging", bench_logging),
-                      ("memory", bench_memory), ("busload", bench_busload), ("rig_modes", bench_rig_modes)):
+                      ("memory", bench_memory), ("busload", bench_busload), ("rig_modes", bench_rig_modes),
+                      ("plants", bench_plants)):
         if name not in R:
             continue
         try:

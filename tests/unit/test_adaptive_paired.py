@@ -136,9 +136,35 @@ def test_modes_controller_exposes_horizon_and_lag_with_feedback_too():
     assert c.horizon is not None and c.lag is not None
     assert c.horizon(st)[0] == pytest.approx(2 * T)
     assert c.lag(st)[1] == 2
-    rival = build.controller(config.override(config.load(None), ["controller.mode=bouc-wen"]))
-    assert rival.horizon is None and rival.lag is None
     assert modes.carry_state(c, st) is st
+    fixed = build.controller(config.override(config.load(None), ["controller.mode=bouc-wen", "controller.preview_s=0.01"]))
+    assert fixed.horizon is None and fixed.lag is None and fixed.delay_ticks == 12
+
+
+def test_a_rival_mode_gets_the_drives_lag_too_and_pairs_by_it():
+    """modes.with_lag: bouc-wen with preview_s auto estimates D from the motor (Eqn 14), previews
+    by it and runs its own law with round(D̂) (and γ ≤ 2/D)."""
+    c = build.controller(cfg("controller.mode=bouc-wen"))
+    assert c.lag_params is not None and c.horizon is not None
+    pp = pm.PlantParams(drive_tau=0.012)
+    ref = Reference("sine", 0.2, 0.5, 0.0)
+    ps = pm.initial_state(pp, 0.0)
+    st = c.initial_state(c.params, ps.motor)
+    held, errs = ps.motor, []
+    for k in range(6000):
+        y, x = round(ps.joint / Q) * Q, round(ps.motor / Q) * Q
+        ps = pm.step(pp, ps, held, T)
+        preview, _ = c.horizon(st)
+        tgt, tv = ref.at(k * T + preview)
+        st, out = c.step(c.params, st, ad.ControllerInput(ref.at(k * T)[0], tgt, tv, y, True, 0.0, x, True))
+        held = out.command
+        errs.append(out.error)
+    lag_s, n, d, _ = c.lag(st)
+    assert n == 2 and lag_s == pytest.approx(0.012, abs=5e-4)
+    assert len(st.inner.history) == round(d)                 # its regressor ring follows the estimate
+    assert c.horizon(st)[0] == pytest.approx(d * T)
+    tail = errs[3000:]
+    assert math.sqrt(sum(e * e for e in tail) / len(tail)) < 0.02     # it tracks (none: ~0.05 rad)
 
 
 @pytest.mark.parametrize("tau, residual", [(0.0, 0.0), (0.010, 0.0), (0.010, 0.004), (0.020, -0.003)])
