@@ -258,6 +258,21 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
         result.notes.append("RUNNING ticks are not one contiguous block of records")
     col = {name: table[name][run] for name in ("reference", "target", "target_velocity", "joint_position",
                                                "command", "error", "m", "c_r", "c_l", "flags", "tick")}
+    pv = preview_input(table, col["tick"].astype(np.int64))
+    if pv is not None and math.isnan(pv["preview_s"][-1]):
+        # a log cut short (a crash, a damaged tail) can end with ticks whose /bowdend/preview row
+        # was in the chunk that was lost: what the switch used there is unknown, so they are left out
+        have = np.flatnonzero(~np.isnan(np.array(pv["preview_s"], dtype=np.float64)))
+        keep = int(have[-1]) + 1 if len(have) else 0
+        result.notes.append(f"the last {len(run) - keep} RUNNING ticks have no /bowdend/preview row (the log "
+                            "was cut there): not checked")
+        run = run[:keep]
+        col = {k: v[:keep] for k, v in col.items()}
+        pv = {k: v[:keep] for k, v in pv.items()}
+        result.checked = keep
+        if not keep:
+            result.final_state = state
+            return result
     fresh = ((col["flags"] & int(Flag.STALE_JOINT)) == 0).tolist()
     if state is None:
         state = controller.initial_state(controller.params, initial_command(table, meta, int(run[0])))
@@ -278,9 +293,8 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
         result.notes.append(f"{len(bounds) - 1} controller change(s) at run time re-run from the log's events")
     commands, errors, flags = [], [], []
     est: list[tuple[float, float, float]] = []
-    pv = preview_input(table, ticks_all)
-    motor = table["motor_position"][run].tolist() if pv is not None else None
-    motor_fresh = ((col["flags"] & int(Flag.STALE_MOTOR)) == 0).tolist() if pv is not None else None
+    motor = table["motor_position"][run].tolist()          # the lag estimate's input (Eqn 14)
+    motor_fresh = ((col["flags"] & int(Flag.STALE_MOTOR)) == 0).tolist()
     lags: list[tuple[float, ...]] | None = [] if pv is not None else None
     inputs = (col["reference"].tolist(), col["target"].tolist(), col["target_velocity"].tolist(),
               col["joint_position"].tolist(), fresh, tension, motor, motor_fresh,

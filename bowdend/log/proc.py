@@ -145,6 +145,8 @@ class ProcessLogWriter:
             self._dropped_here += 1
             return
         cls = rec.__class__
+        if cls is _Tick and self._n_pending >= BATCH:
+            self._flush()          # at a tick's start: a pipe write holds whole ticks (a part never half of one)
         try:
             if cls is _Tick:
                 data = _TICK + schema.encode(rec)
@@ -164,7 +166,7 @@ class ProcessLogWriter:
             return
         self._pending += data
         self._n_pending += 1
-        if self._n_pending >= BATCH or cls is _Event:
+        if cls is _Event:
             self._flush()
 
     def _flush(self) -> None:

@@ -35,12 +35,13 @@ from __future__ import annotations
 import collections
 import os
 import threading
+import time
 from typing import Any
 
 from bowdend.log import schema
 from bowdend.log.logfiles import LogPathError, apply_retention, open_log_file, part_path
 from bowdend.log.pacing import _PacedDrain
-from bowdend.log.sink import _COMPRESSION, McapSink, _check_metadata, _clock_metadata
+from bowdend.log.sink import _COMPRESSION, TICK, McapSink, _check_metadata, _clock_metadata
 from bowdend.log.writelog import WriterStats, write_log
 
 __all__ = ["LogPathError", "TickLogWriter", "WriterStats", "open_log_file", "write_log"]
@@ -229,13 +230,24 @@ class TickLogWriter(_PacedDrain):
     def _next_path(self) -> str:
         return part_path(self.path, len(self.paths))
 
-    def _maybe_rotate(self) -> None:
+    def _rotation_due(self) -> bool:
         sink = self._sink
         if sink is None or not sink.written_here:   # a part starts with a tick
+            return False
+        return bool((self.rotate_bytes and self._file_size() >= self.rotate_bytes)
+                    or (self.rotate_ns and sink.last_t - sink.first_t >= self.rotate_ns))
+
+    def _finish_tick(self) -> None:
+        """Write what is queued of the tick last written (its records after the TickRecord)."""
+        q = self._q
+        while q and not self._starts_tick(q[0]):
+            self._drain(1, pace=False)
+
+    def _maybe_rotate(self) -> None:
+        if not self._rotation_due():
             return
-        if not ((self.rotate_bytes and self._file_size() >= self.rotate_bytes)
-                or (self.rotate_ns and sink.last_t - sink.first_t >= self.rotate_ns)):
-            return
+        sink = self._sink
+        assert sink is not None
         written = self._written_before + sink.written
         rejected = self._rejected_before + sink.rejected
         sink.finish()
@@ -354,14 +366,32 @@ class TickLogWriter(_PacedDrain):
             elif n:
                 try:
                     self._drain(n, pace=self.pace and not stopping)
+                    # A tick's other records (tension, preview, events) follow its TickRecord:
+                    # a new part starts only where the queue holds the next tick's first record,
+                    # so a part never holds half a tick (verify re-runs a part from its own
+                    # channels); with the queue empty the rotation waits for the next round.
+                    self._finish_tick()
                     # Push completed chunks to the OS each batch so a SIGKILL loses
                     # at most the chunk in progress plus the queue.
                     self._file.flush()
+                    if not q and self._rotation_due():
+                        # the tick's last records may be on their way (they follow the TickRecord
+                        # within microseconds): wait for them, at most a few loop periods
+                        until = time.monotonic_ns() + min(4 * self._period_ns, 20_000_000)
+                        while not q and time.monotonic_ns() < until:
+                            time.sleep(0.0002)
+                        self._finish_tick()
                     self._maybe_rotate()
                 except BaseException as e:
                     self._fail(e)  # records still queued are discarded next round
             if stopping and not q:
                 return
+
+    def _starts_tick(self, item: Any) -> bool:
+        """Whether a queued item is a tick's first record (a TickRecord, or its encoded payload)."""
+        if self.encoded:
+            return item[0] == TICK
+        return item.__class__ is schema.TickRecord
 
     def _fail(self, e: BaseException) -> None:
         self._error = e

@@ -69,6 +69,21 @@ def test_verify_passes_on_fresh_logs_of_every_mode(logs, capsys, mode):
     assert "verify: OK" in out and f"({mode})" in out and "bit for bit" in out
 
 
+def rewrite(path, t, recs, metadata):
+    """The log ``t`` again with ``recs`` for its ticks, its /bowdend/preview rows as they were (the
+    switch velocities and lag estimates --verify re-runs) and ``metadata``."""
+    from bowdend.log.channels import read_preview
+    from bowdend.log.schema import PreviewRecord
+    rows = read_preview(t.path)
+    by_tick = {int(r["tick"]): PreviewRecord(*(x.item() for x in r)) for r in rows}
+    merged = []
+    for rec in recs:
+        merged.append(rec)
+        if rec.tick in by_tick:
+            merged.append(by_tick[rec.tick])
+    write_log(path, merged, metadata=metadata, preview=bool(by_tick))
+
+
 def test_verify_fails_naming_the_tick_of_an_altered_command(logs, tmp_path, capsys):
     t = read_ticks(logs["adaptive"])
     recs = [t.row(i) for i in range(len(t))]
@@ -76,7 +91,7 @@ def test_verify_fails_naming_the_tick_of_an_altered_command(logs, tmp_path, caps
     i = int(run[1234])
     recs[i] = recs[i]._replace(command=np.nextafter(recs[i].command, np.inf))   # one ulp
     bad = tmp_path / "altered.mcap"
-    write_log(bad, recs, metadata=t.metadata["bowdend"])
+    rewrite(bad, t, recs, t.metadata["bowdend"])
     code, out, _ = replay(capsys, bad, "--verify")
     assert code == 1
     assert f"first difference at tick {recs[i].tick}" in out and "command logged" in out
@@ -127,7 +142,7 @@ def test_verify_of_a_rival_names_the_tick_altered_by_one_ulp(rival_logs, tmp_pat
     i = int(run[len(run) // 2])
     recs[i] = recs[i]._replace(**{field: float(np.nextafter(getattr(recs[i], field), np.inf))})
     bad = tmp_path / "altered.mcap"
-    write_log(bad, recs, metadata=t.metadata["bowdend"])
+    rewrite(bad, t, recs, t.metadata["bowdend"])
     code, out, _ = replay(capsys, bad, "--verify", "--json")
     assert code == 1
     first = json.loads(out)["verify"]["first_difference"]
@@ -149,7 +164,7 @@ def test_verify_re_runs_the_logged_parameters(rival_logs, tmp_path, capsys, labe
     node[last] *= 1.01
     meta[key] = json.dumps(raw)
     bad = tmp_path / "regained.mcap"
-    write_log(bad, [t.row(i) for i in range(len(t))], metadata=meta)
+    rewrite(bad, t, [t.row(i) for i in range(len(t))], meta)
     code, out, _ = replay(capsys, bad, "--verify")
     assert code == 1 and "first difference at tick" in out
 
@@ -176,7 +191,7 @@ def test_verify_reruns_the_tension_feedforward_from_the_tension_channel(tmp_path
     raw["tension_gain"] = 0.0
     meta["controller"] = json.dumps(raw)
     bad = tmp_path / "no-gain.mcap"
-    write_log(bad, [t.row(i) for i in range(len(t))], metadata=meta)
+    rewrite(bad, t, [t.row(i) for i in range(len(t))], meta)
     code, out, _ = replay(capsys, bad, "--verify")
     assert code == 1 and "first difference at tick" in out
 
@@ -337,7 +352,7 @@ def test_whatif_table_and_plot(logs, tmp_path, capsys):
     code, out, _ = replay(capsys, logs["adaptive"], "--set", "controller.gamma=0.3", "--plant", "sim",
                           "--plot", tmp_path / "wi.png")
     assert code == 0
-    assert "logged (rig)" in out and "model, what-if settings" in out and "gamma 0.1667 -> 0.3" in out
+    assert "logged (rig)" in out and "model, what-if settings" in out and "gamma 0.5 -> 0.3" in out
     assert (tmp_path / "wi.png").stat().st_size > 50_000
 
 
@@ -389,7 +404,7 @@ def test_identify_recovers_the_simulated_rig_within_10_percent(tmp_path):
 
 def test_identify_lockstep_ideal_plant_is_exact(tmp_path):
     cfg = make_cfg("controller.mode=none", "reference.kind=triangle", "reference.frequency=0.5",
-                   "sim.plant.kind=ideal")
+                   "sim.plant.kind=ideal", "controller.preview_s=0")    # the clean ramp identify expects
     result, _ = run_lockstep(cfg, 3.0, tmp_path / "ideal.mcap")
     ident = identify(read_ticks(tmp_path / "ideal.mcap"))
     assert (ident.m, ident.c_r, ident.c_l) == pytest.approx((1.0, 0.05, -0.05), rel=0.005)

@@ -141,21 +141,25 @@ def test_a_log_without_the_flag_has_no_preview_channel_and_refuses_the_records(t
     assert len(read_tension(path)) == n and len(read_ticks(path)) == n
 
 
-def test_preview_rows_of_a_rotated_run_come_back_in_order(tmp_path):
+@pytest.mark.parametrize("cls", WRITERS)
+def test_preview_rows_of_a_rotated_run_come_back_in_order(tmp_path, cls):
     path = tmp_path / "rot.mcap"
     n = 1500                                  # 1.5 s of 1 kHz ticks, parts every 0.5 s
-    w = TickLogWriter(path, metadata={}, preview=True, rotate_s=0.5, pace=False)
+    w = cls(path, metadata={}, preview=True, rotate_s=0.5, **({"pace": False} if cls is TickLogWriter else {}))
     w.start()
     for i in range(n):
         w.write(tick(i))
+        if i % 7 == 3:                        # the writer drains between a tick's two records
+            getattr(w, "wake", lambda: None)()
+            time.sleep(0.002)
         w.write(preview(i))
-        if i % 100 == 99:
-            w.wake()
-            time.sleep(0.03)
     st = w.close()
     assert st.error is None and len(w.paths) >= 3
     assert all(has_channel(p, schema.PREVIEW_TOPIC) for p in w.paths)           # every part has the channel
     assert row_bytes(read_preview(w.paths)) == expected([preview(i) for i in range(n)])
+    for p in w.paths:                         # a part holds whole ticks: verify re-runs a part alone
+        ticks = read_ticks(p)["tick"].astype(np.int64).tolist()
+        assert read_preview(p)["tick"].astype(np.int64).tolist() == ticks
 
 
 def test_write_log_and_open_writer_take_the_preview_flag(tmp_path):

@@ -208,7 +208,13 @@ def test_log_metadata_is_written_and_read_back_by_one_module():
     meta = log_metadata(cfg, ctl)
     assert meta == md.written(config_text=cfg.text, config_source=cfg.source, period_s=cfg.period_s,
                               mode=ctl.mode, params=params, feedback=fb)
-    assert tuple(meta) == md.KEYS and all(isinstance(v, str) for v in meta.values())
+    assert tuple(meta) == tuple(k for k in md.KEYS if k != "controller_lag") and all(
+        isinstance(v, str) for v in meta.values())
+    rival = build.controller(config.override(cfg, ["controller.mode=bouc-wen"]))   # preview_s auto
+    rmeta = log_metadata(cfg, rival)
+    assert tuple(rmeta) == tuple(k for k in md.KEYS if k != "controller_feedback")
+    back = md.controller_from_metadata(rmeta)
+    assert back.lag_params == rival.lag_params and back.lag_gamma == rival.lag_gamma and back.params == rival.params
     assert md.mode_of(meta) == params.mode.value and md.mode_label(meta) == params.mode.value + "+fb"
     again = md.controller_from_metadata(meta)
     assert again.params == params and again.feedback == fb and again.mode == ctl.mode
