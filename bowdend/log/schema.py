@@ -233,6 +233,17 @@ def parse_schema_fields(text: str) -> tuple[tuple[str, str], ...]:
     return tuple(out)
 
 
+def _fixed_layout(fields: tuple[tuple[str, str], ...]) -> tuple[np.dtype, struct.Struct]:
+    """(numpy dtype, struct with the CDR header) of one of the small fixed-size channels; its
+    ``t_ns`` sits where the tick's does (the log writer process times messages by that offset)
+    and every field is aligned to its size (packed == CDR, no padding)."""
+    dt = np.dtype([(name, _NP_TYPE[typ]) for name, typ in fields])
+    st = struct.Struct("<4s" + "".join(_STRUCT_CODE[typ] for _, typ in fields))
+    assert len(CDR_HEADER) + _offset(dt, "t_ns") == T_NS_OFFSET
+    assert all(_offset(dt, n) % field_dtype(dt, n).itemsize == 0 for n, _ in fields)
+    return dt, st
+
+
 # --- /bowdend/tension: the optional cable-tension input, one message per tick -------------
 # A channel of its own (only in logs of rigs with a tension sensor), so /bowdend/tick, which
 # other tools read, keeps its fields; replay joins the two by ``tick``.
@@ -250,11 +261,9 @@ TENSION_SCHEMA_TEXT: str = (
     "int64 t_ns  # monotonic deadline of this tick, ns\n"
     "float64 tension  # N, NaN before the first sample\n"
 )
-TENSION_DTYPE: np.dtype = np.dtype([(name, _NP_TYPE[typ]) for name, typ in TENSION_FIELDS])
-_TENSION_STRUCT = struct.Struct("<4s" + "".join(_STRUCT_CODE[typ] for _, typ in TENSION_FIELDS))
+TENSION_DTYPE, _TENSION_STRUCT = _fixed_layout(TENSION_FIELDS)
 #: Size in bytes of one encoded /bowdend/tension payload, CDR header included.
 TENSION_PAYLOAD_SIZE: int = _TENSION_STRUCT.size
-assert len(CDR_HEADER) + _offset(TENSION_DTYPE, "t_ns") == T_NS_OFFSET
 
 
 class TensionRecord(NamedTuple):
@@ -302,13 +311,9 @@ PREVIEW_SCHEMA_TEXT: str = (
     "float64 residual_lag_s  # the lag beyond the drive's, adapted from the joint error, s (NaN: fixed)\n"
     "uint32 transport_ticks  # estimated\n"
 )
-PREVIEW_DTYPE: np.dtype = np.dtype([(name, _NP_TYPE[typ]) for name, typ in PREVIEW_FIELDS])
-_PREVIEW_STRUCT = struct.Struct("<4s" + "".join(_STRUCT_CODE[typ] for _, typ in PREVIEW_FIELDS))
+PREVIEW_DTYPE, _PREVIEW_STRUCT = _fixed_layout(PREVIEW_FIELDS)
 #: Size in bytes of one encoded /bowdend/preview payload, CDR header included (64).
 PREVIEW_PAYLOAD_SIZE: int = _PREVIEW_STRUCT.size
-# CDR aligns each field to its size from the end of the header: packed == aligned here, no padding.
-assert all(_offset(PREVIEW_DTYPE, n) % field_dtype(PREVIEW_DTYPE, n).itemsize == 0 for n, _ in PREVIEW_FIELDS)
-assert len(CDR_HEADER) + _offset(PREVIEW_DTYPE, "t_ns") == T_NS_OFFSET
 
 
 class PreviewRecord(NamedTuple):
@@ -363,11 +368,9 @@ SETPOINT_SCHEMA_TEXT: str = (
     "uint8 status  # bit0 gap (seq skipped before it), bit1 dropped (old seq: reorder or duplicate), "
     "bit2 clipped (outside the joint limits)\n"
 )
-SETPOINT_DTYPE: np.dtype = np.dtype([(name, _NP_TYPE[typ]) for name, typ in SETPOINT_FIELDS])
-_SETPOINT_STRUCT = struct.Struct("<4s" + "".join(_STRUCT_CODE[typ] for _, typ in SETPOINT_FIELDS))
+SETPOINT_DTYPE, _SETPOINT_STRUCT = _fixed_layout(SETPOINT_FIELDS)
 #: Size in bytes of one encoded /bowdend/setpoint_in payload, CDR header included (54).
 SETPOINT_PAYLOAD_SIZE: int = _SETPOINT_STRUCT.size
-assert len(CDR_HEADER) + _offset(SETPOINT_DTYPE, "t_ns") == T_NS_OFFSET
 SOURCE_UDP, SOURCE_FOXGLOVE = 0, 1
 
 
