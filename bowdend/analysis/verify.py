@@ -327,6 +327,14 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
         bad |= values.view(np.int64) != np.ascontiguousarray(col[name], dtype=np.float64).view(np.int64)
     logged_flags = col["flags"].astype(np.int64) & CONTROLLER_FLAGS
     bad |= logged_flags != np.array(flags, dtype=np.int64)
+    if pv is not None:
+        lost = np.isnan(np.array(pv["preview_s"], dtype=np.float64))
+        if lost.any():
+            # a tick whose /bowdend/preview row the writer dropped (a full queue): its switch velocity
+            # is unknown, so it is not compared; a difference after it is most likely its consequence
+            bad &= ~lost
+            result.notes.append(f"{int(lost.sum())} RUNNING ticks have no /bowdend/preview row (dropped by the "
+                                "log writer): not compared; a difference after one of them may be its consequence")
     result.differing = int(np.sum(bad))
     if result.differing:
         i = int(np.argmax(bad))

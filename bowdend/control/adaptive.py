@@ -79,7 +79,10 @@ class ControllerParams:
     @property
     def ring(self) -> int:
         """How many past regressors the state keeps: the longest delay the pairing can use."""
-        return max(self.delay_ticks, self.lag.max_ticks) if self.lag is not None else self.delay_ticks
+        if self.lag is None:
+            return self.delay_ticks
+        residual = math.ceil(self.residual_hi / self.period_s) if self.residual_hi > 0.0 else 0
+        return max(self.delay_ticks, self.lag.max_ticks + residual + 1)
 
 
 # State, input and output are made once per tick: NamedTuples, immutable like frozen
@@ -121,8 +124,10 @@ def initial_state(params: ControllerParams, motor_position: float) -> Controller
 
 def delay(params: ControllerParams, state: ControllerState) -> float:
     """The delay D in (fractional) ticks: estimated (Eqns 14, 17) or fixed (Eqn 7)."""
-    if state.lag is not None:
-        return lagmod.delay_ticks(state.lag) + (state.residual / params.period_s if state.residual else 0.0)
+    lag = state.lag
+    if lag is not None:      # never below the transport ticks, never beyond the regressor ring
+        d = lagmod.delay_ticks(lag) + (state.residual / params.period_s if state.residual else 0.0)
+        return min(max(d, float(lag.n)), float(params.ring))
     return float(params.delay_ticks)
 
 
@@ -297,7 +302,7 @@ def _step_paired(params: ControllerParams, state: ControllerState,
             lag = lagmod.update(lp, lag, inp.motor, tuple(-history[-i][1] for i in range(1, lp.transports[-1] + 1)))
         else:
             lag = lag._replace(x_prev=inp.motor)
-        d_float = lagmod.delay_ticks(lag) + residual / params.period_s
+        d_float = min(max(lagmod.delay_ticks(lag) + residual / params.period_s, float(lag.n)), float(params.ring))
     else:
         d_float = float(params.delay_ticks)
     d = max(1, round(d_float))

@@ -98,6 +98,9 @@ def update(params: LagParams, state: LagState, motor: float, commands: tuple[flo
         return state._replace(x_prev=motor)
     y = motor - x0
     ns = params.transports
+    for n in ns:                 # a command that was not finite (never sent) breaks the pair too
+        if not math.isfinite(commands[n - 1]):
+            return state._replace(x_prev=motor)
     k = ns.index(state.n) if state.n in ns else 0
     phi_sel = commands[ns[k] - 1] - x0
     r = y - state.beta * phi_sel

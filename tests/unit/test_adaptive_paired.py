@@ -184,3 +184,19 @@ def test_the_error_is_paired_with_the_target_aimed_at_round_d_ticks_ago(tau, res
         new, out = ad.step(p, st, inp)
         assert (new.theta != st.theta) == moves
         assert not out.flags & ad.ADAPT_SKIPPED
+
+
+def test_the_delay_stays_between_the_transport_and_the_regressor_ring():
+    """Found in review: a residual left from an earlier estimate could take D below zero (a negative
+    gain and preview), and a slow drive plus the residual beyond the ring (the pairing never found
+    its regressor: adaptation stopped for good)."""
+    from bowdend.control import lag as lagmod
+    p = build.controller_params(cfg())
+    st = ad.initial_state(p, 0.0)
+    low = st._replace(lag=st.lag._replace(n=1, beta=1.0), residual=-0.015)
+    assert ad.delay(p, low) == 1.0 and ad.horizon(p, low)[0] == pytest.approx(T)
+    high = st._replace(lag=st.lag._replace(beta=p.lag.beta_min), residual=p.residual_hi)
+    assert lagmod.delay_ticks(high.lag) + p.residual_hi / T <= p.ring       # the ring holds the longest D
+    hist = tuple((1.0, -0.01, 0.0, 0.01, 0.5) for _ in range(p.ring))
+    out = ad.step(p, high._replace(history=hist), ad.ControllerInput(0.0, 0.0, 0.5, 0.02, True))[1]
+    assert not out.flags & ad.ADAPT_SKIPPED

@@ -103,3 +103,11 @@ def test_bounds_hold_for_any_input():
         assert p.beta_min <= st.beta <= 1.0 and st.n in p.transports
         assert 0.0 <= lag.drive_lag_s(st, T) <= p.max_lag_s + 1e-12
     assert lag.delay_ticks(st) <= p.max_ticks
+
+
+def test_a_command_that_was_not_finite_does_not_poison_the_fit():
+    p = lag.LagParams(T)
+    st, _ = drive_run(0.020, 2, 2.0)
+    after = lag.update(p, st._replace(x_prev=0.1), 0.1001, (math.nan, 0.1, 0.1, 0.1))
+    assert after.spp == st.spp and after.spy == st.spy and after.x_prev == 0.1001
+    assert all(math.isfinite(a) for a in after.spp)
