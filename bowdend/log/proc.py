@@ -84,6 +84,8 @@ class ProcessLogWriter:
         self._fd: int | None = None
         self._pending = bytearray()
         self._n_pending = 0
+        self._pending_t: Any = None    # t_ns of the last record packed (a tick's records share it)
+        self._urgent = False           # an event is pending: hand the batch over at the next tick
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()   # (batch, records)
         self._n_backlog = 0
         self._dropped_here = 0
@@ -139,14 +141,18 @@ class ProcessLogWriter:
         return self._rejected_here + (st["rejected"] if st else 0)
 
     def write(self, rec: Any) -> None:
-        """Pack one record; every BATCH records (and every event) hand the batch to the pipe.
-        Never blocks, never raises: a record that cannot be packed is counted as rejected."""
+        """Pack one record; at the first record of a new tick (another t_ns) the batch goes to the
+        pipe once it holds BATCH records or an event: a pipe write holds whole ticks, so the child
+        never starts a new part in the middle of one. Never blocks, never raises: a record that
+        cannot be packed is counted as rejected."""
         if self._fd is None:
             self._dropped_here += 1
             return
         cls = rec.__class__
-        if cls is _Tick and self._n_pending >= BATCH:
-            self._flush()          # at a tick's start: a pipe write holds whole ticks (a part never half of one)
+        t_ns = rec[1] if isinstance(rec, tuple) and len(rec) > 1 else None
+        if self._n_pending and t_ns != self._pending_t and (self._n_pending >= BATCH or self._urgent):
+            self._flush()
+        self._pending_t = t_ns
         try:
             if cls is _Tick:
                 data = _TICK + schema.encode(rec)
@@ -167,9 +173,10 @@ class ProcessLogWriter:
         self._pending += data
         self._n_pending += 1
         if cls is _Event:
-            self._flush()
+            self._urgent = True        # on its way at the next tick's first record
 
     def _flush(self) -> None:
+        self._urgent = False
         if self._n_pending:
             self._backlog.append((bytes(self._pending), self._n_pending))
             self._n_backlog += self._n_pending

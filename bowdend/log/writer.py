@@ -41,7 +41,7 @@ from typing import Any
 from bowdend.log import schema
 from bowdend.log.logfiles import LogPathError, apply_retention, open_log_file, part_path
 from bowdend.log.pacing import _PacedDrain
-from bowdend.log.sink import _COMPRESSION, TICK, McapSink, _check_metadata, _clock_metadata
+from bowdend.log.sink import _COMPRESSION, _T_NS, EVENT, McapSink, _check_metadata, _clock_metadata
 from bowdend.log.writelog import WriterStats, write_log
 
 __all__ = ["LogPathError", "TickLogWriter", "WriterStats", "open_log_file", "write_log"]
@@ -140,6 +140,7 @@ class TickLogWriter(_PacedDrain):
         self._stats: WriterStats | None = None
         self.offset_ns = 0
         self._clock: dict[str, str] = {}
+        self._last_t: int | None = None   # t_ns of the tick the last batch ended in (rotation)
         self._written_before = 0   # records in files already rotated out
         self._rejected_before = 0  # records rejected by the sinks of those files
 
@@ -238,9 +239,10 @@ class TickLogWriter(_PacedDrain):
                     or (self.rotate_ns and sink.last_t - sink.first_t >= self.rotate_ns))
 
     def _finish_tick(self) -> None:
-        """Write what is queued of the tick last written (its records after the TickRecord)."""
+        """Write what is queued of the tick last written: every record of a tick carries its
+        deadline (t_ns), the TickRecord and what the loop logs with it, a change event before it."""
         q = self._q
-        while q and not self._starts_tick(q[0]):
+        while q and self._t_ns(q[0]) == self._last_t:
             self._drain(1, pace=False)
 
     def _maybe_rotate(self) -> None:
@@ -365,6 +367,7 @@ class TickLogWriter(_PacedDrain):
                 self._dropped_thread += n
             elif n:
                 try:
+                    self._last_t = self._t_ns(q[n - 1])      # the tick the batch ends in
                     self._drain(n, pace=self.pace and not stopping)
                     # A tick's other records (tension, preview, events) follow its TickRecord:
                     # a new part starts only where the queue holds the next tick's first record,
@@ -387,11 +390,15 @@ class TickLogWriter(_PacedDrain):
             if stopping and not q:
                 return
 
-    def _starts_tick(self, item: Any) -> bool:
-        """Whether a queued item is a tick's first record (a TickRecord, or its encoded payload)."""
-        if self.encoded:
-            return item[0] == TICK
-        return item.__class__ is schema.TickRecord
+    def _t_ns(self, item: Any) -> int | None:
+        """The t_ns of a queued record or encoded payload (None: unreadable; the sink rejects it)."""
+        try:
+            if not self.encoded:
+                return int(item[1])
+            kind, data = item
+            return _T_NS.unpack_from(data, 0 if kind == EVENT else schema.T_NS_OFFSET)[0]
+        except Exception:  # noqa: BLE001 - a malformed record is the sink's to count
+            return None
 
     def _fail(self, e: BaseException) -> None:
         self._error = e

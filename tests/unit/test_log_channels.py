@@ -313,10 +313,11 @@ def test_a_batch_above_pipe_buf_goes_through_a_full_pipe_in_parts(tmp_path):
         got = bytearray()
         for i in range(400):
             w.write(tick(i))
+            if i == 4:        # the event's batch went at the next tick's first record
+                assert w.queue_depth > 0 and w.pipe_full >= 1   # it did not all fit: kept, not blocked
             w.write(setpoint(i))
             if i == 3:
                 w.write(big)
-                assert w.queue_depth > 0 and w.pipe_full >= 1   # it did not all fit: kept, not blocked
             if i % 40 == 39:
                 got += os.read(rfd, 1 << 20)     # the child drains now and then
         w._flush()                               # the partial batch too

@@ -14,10 +14,10 @@ import pytest
 
 from bowdend import config
 from bowdend.log import schema
-from bowdend.log.channels import has_channel, read_preview, read_tension
+from bowdend.log.channels import has_channel, read_events, read_preview, read_tension
 from bowdend.log.proc import BATCH, ProcessLogWriter
 from bowdend.log.reader import read_ticks
-from bowdend.log.schema import PreviewRecord, TickRecord
+from bowdend.log.schema import EventRecord, PreviewRecord, TickRecord
 from bowdend.log.sink import PREVIEW, TICK, McapSink
 from bowdend.log.writer import TickLogWriter, write_log
 from bowdend.runtime.logfile import open_writer
@@ -148,6 +148,10 @@ def test_preview_rows_of_a_rotated_run_come_back_in_order(tmp_path, cls):
     w = cls(path, metadata={}, preview=True, rotate_s=0.5, **({"pace": False} if cls is TickLogWriter else {}))
     w.start()
     for i in range(n):
+        if i % 50 == 1 and i > 1:             # a change event comes before its tick's TickRecord,
+            w.write(EventRecord(i, tick(i).t_ns, "controller.gamma", 0.1, 0.2, None))
+            getattr(w, "wake", lambda: None)()     # and the writer drains right after it (at 500
+            time.sleep(0.002)                      # and 1000 a new part is due: 501 is the next)
         w.write(tick(i))
         if i % 7 == 3:                        # the writer drains between a tick's two records
             getattr(w, "wake", lambda: None)()
@@ -157,9 +161,14 @@ def test_preview_rows_of_a_rotated_run_come_back_in_order(tmp_path, cls):
     assert st.error is None and len(w.paths) >= 3
     assert all(has_channel(p, schema.PREVIEW_TOPIC) for p in w.paths)           # every part has the channel
     assert row_bytes(read_preview(w.paths)) == expected([preview(i) for i in range(n)])
+    events = 0
     for p in w.paths:                         # a part holds whole ticks: verify re-runs a part alone
         ticks = read_ticks(p)["tick"].astype(np.int64).tolist()
         assert read_preview(p)["tick"].astype(np.int64).tolist() == ticks
+        evs = read_events(p)
+        assert {e.tick for e in evs} <= set(ticks)              # with the tick they belong to
+        events += len(evs)
+    assert events == n // 50 - 1
 
 
 def test_write_log_and_open_writer_take_the_preview_flag(tmp_path):
