@@ -44,6 +44,12 @@ class LagParams:
     max_lag_s: float = 0.1                        # a position loop slower than this is not tracked
     min_excitation: float = 1e-4                  # rad²: Σ w·φ² a fit needs before it is used
 
+    def __post_init__(self) -> None:
+        if self.transports != tuple(range(1, len(self.transports) + 1)):
+            raise ValueError(f"transports must be 1, 2, ..., N, got {self.transports}")
+        if self.initial_transport not in self.transports:
+            raise ValueError(f"initial_transport {self.initial_transport} is not among {self.transports}")
+
     @property
     def forget(self) -> float:
         return 1.0 - self.period_s / self.memory_s
@@ -96,14 +102,14 @@ def update(params: LagParams, state: LagState, motor: float, commands: tuple[flo
         return state._replace(x_prev=math.nan)
     if not math.isfinite(x0):
         return state._replace(x_prev=motor)
-    y = motor - x0
-    ns = params.transports
-    for n in ns:                 # a command that was not finite (never sent) breaks the pair too
-        if not math.isfinite(commands[n - 1]):
+    ns = params.transports                 # 1, 2, ..., N (LagParams checks it)
+    phis = [c - x0 for c in commands[:len(ns)]]
+    for f in phis:                         # a command that was not finite (never sent) breaks the pair too
+        if not math.isfinite(f):
             return state._replace(x_prev=motor)
-    k = ns.index(state.n) if state.n in ns else 0
-    phi_sel = commands[ns[k] - 1] - x0
-    r = y - state.beta * phi_sel
+    y = motor - x0
+    k = state.n - 1
+    r = y - state.beta * phis[k]
     r2 = r * r
     s2 = state.scale2
     lam = params.forget
@@ -116,27 +122,28 @@ def update(params: LagParams, state: LagState, motor: float, commands: tuple[flo
         s2 = s2 + mu * (r2 - s2) if s2 > 0.0 else r2
     wy = w * y
     syy = lam * state.syy + wy * y
-    spp, spy = [], []
-    best, best_res = -1, math.inf
-    cur_res = math.inf
-    bmin = params.beta_min
-    for i, n in enumerate(ns):
-        phi = commands[n - 1] - x0
-        a = lam * state.spp[i] + w * phi * phi
-        b = lam * state.spy[i] + wy * phi
-        spp.append(a)
-        spy.append(b)
-        if a >= params.min_excitation and b * b >= MIN_R2 * a * syy:
-            beta = min(max(b / a, bmin), 1.0)
-            res = syy - 2.0 * beta * b + beta * beta * a
-            if res < best_res:
-                best, best_res = i, res
-            if n == state.n:
-                cur_res = res
+    spp = tuple([lam * a + w * f * f for a, f in zip(state.spp, phis)])
+    spy = tuple([lam * b + wy * f for b, f in zip(state.spy, phis)])
+    best, best_res, cur_res = -1, math.inf, math.inf
+    bmin, exc, r2min = params.beta_min, params.min_excitation, MIN_R2 * syy
+    for i, a in enumerate(spp):
+        if a < exc:
+            continue
+        b = spy[i]
+        if b * b < r2min * a:
+            continue
+        beta = b / a
+        beta = bmin if beta < bmin else (1.0 if beta > 1.0 else beta)
+        res = syy - 2.0 * beta * b + beta * beta * a
+        if res < best_res:
+            best, best_res = i, res
+        if i == k:
+            cur_res = res
     n_new, beta_new = state.n, state.beta
     if best >= 0:
         # keep the current transport unless another explains the motion clearly better
-        i = best if ns[best] == state.n or best_res < 0.9 * cur_res else k
-        n_new = ns[i]
-        beta_new = min(max(spy[i] / spp[i], bmin), 1.0)
-    return LagState(motor, syy, tuple(spp), tuple(spy), s2, n_new, beta_new)
+        i = best if best == k or best_res < 0.9 * cur_res else k
+        n_new = i + 1
+        beta = spy[i] / spp[i]
+        beta_new = bmin if beta < bmin else (1.0 if beta > 1.0 else beta)
+    return LagState(motor, syy, spp, spy, s2, n_new, beta_new)
