@@ -378,12 +378,13 @@ class TickLogWriter(_PacedDrain):
                     # at most the chunk in progress plus the queue.
                     self._file.flush()
                     if not q and self._rotation_due():
-                        # the tick's last records may be on their way (they follow the TickRecord
-                        # within microseconds): wait for them, at most a few loop periods
+                        # the tick's last records may be on their way (they follow its first
+                        # within microseconds): a record of the next tick proves it complete;
+                        # wait for one, at most a few loop periods
                         until = time.monotonic_ns() + min(4 * self._period_ns, 20_000_000)
                         while not q and time.monotonic_ns() < until:
                             time.sleep(0.0002)
-                        self._finish_tick()
+                            self._finish_tick()
                     self._maybe_rotate()
                 except BaseException as e:
                     self._fail(e)  # records still queued are discarded next round
