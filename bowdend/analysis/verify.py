@@ -146,18 +146,19 @@ def recompute(controller: modes.Controller, state: Any, reference: list[float],
     mfresh = motor_fresh if motor_fresh is not None else [False] * total
     switches = switch if switch is not None else [nan] * total
     horizon, lag_of = controller.horizon, controller.lag
-    estimated = lags is not None and lag_of is not None and lag_of(state) is not None
+    if lags is None or horizon is None:
+        lag_of = None           # nothing to collect (no /bowdend/preview) or nothing estimated
     for i, (r, tg, tv, j, f, tn, m, mf, sv) in enumerate(zip(reference, target, target_velocity, joint, fresh,
                                                                   tensions, motors, mfresh, switches)):
         if progress is not None and i % PROGRESS_EVERY == 0:
             progress(i, total)
-        preview = horizon(state)[0] if estimated and horizon is not None else nan
+        preview = horizon(state)[0] if lag_of is not None and horizon is not None else nan
         state, out = step(params, state, Input(r, tg, tv, j, f, tn, m, mf, sv))
         commands.append(out.command)
         errors.append(out.error)
         est.append(estimates(state))
         flags.append(out.flags)
-        if estimated and lags is not None and lag_of is not None:
+        if lag_of is not None and lags is not None:
             lag_s, n, d, residual = lag_of(state)   # type: ignore[misc]
             lags.append((preview, lag_s, d, residual, float(n)))
     return commands, errors, est, flags, state
@@ -259,16 +260,18 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
     col = {name: table[name][run] for name in ("reference", "target", "target_velocity", "joint_position",
                                                "command", "error", "m", "c_r", "c_l", "flags", "tick")}
     pv = preview_input(table, col["tick"].astype(np.int64))
-    if pv is not None and math.isnan(pv["preview_s"][-1]):
+    lost = np.isnan(np.array(pv["preview_s"], dtype=np.float64)) if pv is not None else None   # no row
+    if pv is not None and lost is not None and lost[-1]:
         # a log cut short (a crash, a damaged tail) can end with ticks whose /bowdend/preview row
         # was in the chunk that was lost: what the switch used there is unknown, so they are left out
-        have = np.flatnonzero(~np.isnan(np.array(pv["preview_s"], dtype=np.float64)))
+        have = np.flatnonzero(~lost)
         keep = int(have[-1]) + 1 if len(have) else 0
         result.notes.append(f"the last {len(run) - keep} RUNNING ticks have no /bowdend/preview row (the log "
                             "was cut there): not checked")
         run = run[:keep]
         col = {k: v[:keep] for k, v in col.items()}
         pv = {k: v[:keep] for k, v in pv.items()}
+        lost = lost[:keep]
         result.checked = keep
         if not keep:
             result.final_state = state
@@ -327,8 +330,7 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
         bad |= values.view(np.int64) != np.ascontiguousarray(col[name], dtype=np.float64).view(np.int64)
     logged_flags = col["flags"].astype(np.int64) & CONTROLLER_FLAGS
     bad |= logged_flags != np.array(flags, dtype=np.int64)
-    if pv is not None:
-        lost = np.isnan(np.array(pv["preview_s"], dtype=np.float64))
+    if lost is not None:
         if lost.any():
             # a tick whose /bowdend/preview row the writer dropped (a full queue): its switch velocity
             # is unknown, so it is not compared; a difference after it is most likely its consequence

@@ -124,11 +124,15 @@ def initial_state(params: ControllerParams, motor_position: float) -> Controller
 
 def delay(params: ControllerParams, state: ControllerState) -> float:
     """The delay D in (fractional) ticks: estimated (Eqns 14, 17) or fixed (Eqn 7)."""
-    lag = state.lag
-    if lag is not None:      # never below the transport ticks, never beyond the regressor ring
-        d = lagmod.delay_ticks(lag) + (state.residual / params.period_s if state.residual else 0.0)
-        return min(max(d, float(lag.n)), float(params.ring))
-    return float(params.delay_ticks)
+    return _delay(params, state.lag, state.residual)
+
+
+def _delay(params: ControllerParams, lag: lagmod.LagState | None, residual: float) -> float:
+    if lag is None:
+        return float(params.delay_ticks)
+    # the drive's D̂ plus the residual, never below the transport ticks, never beyond the ring
+    d = lagmod.delay_ticks(lag) + (residual / params.period_s if residual else 0.0)
+    return min(max(d, float(lag.n)), float(params.ring))
 
 
 def lag_estimate(params: ControllerParams, state: ControllerState) -> tuple[float, int, float, float] | None:
@@ -176,9 +180,15 @@ def adapt(params: ControllerParams, theta: tuple[float, float, float],
           gamma: float | None = None) -> tuple[tuple[float, float, float], bool]:
     """Normalised gradient step with σ-modification, then projection (docs/control.md, Eqns 4-6).
     ``omega``: the regressor (its first three entries). Returns (Θ̂', projected)."""
-    t1, t2, t3 = theta
     w1, w2, w3 = omega[0], omega[1], omega[2]
     g = (params.gamma if gamma is None else gamma) * error / (1.0 + w1 * w1 + w2 * w2 + w3 * w3)
+    return _theta_step(params, theta, w1, w2, w3, g)
+
+
+def _theta_step(params: ControllerParams, theta: tuple[float, float, float], w1: float, w2: float, w3: float,
+                g: float) -> tuple[tuple[float, float, float], bool]:
+    """Θ̂ − g·Γ·ω − σΘ̂ (g: the normalised gain times the error), then the projection of Eqn 6."""
+    t1, t2, t3 = theta
     s = sigma(params, math.sqrt(t1 * t1 + t2 * t2 + t3 * t3))
     n1 = t1 - g * w1 - s * t1
     n2 = t2 - g * params.gamma_m * w2 - s * t2
@@ -265,21 +275,14 @@ def adapt_residual(params: ControllerParams, theta: tuple[float, float, float], 
     the drive's estimate does not hold (a compliant cable's, a bias of the fit). Returns (Θ̂',
     Θ̂₄', flags); Θ̂ is kept when the result is not finite. ``floor``: Θ̂₄ never takes the total
     delay below the transport ticks."""
-    t1, t2, t3 = theta
     w1, w2, w3, w4 = entry[0], entry[1], entry[2], entry[4]
     g = gamma * error / (1.0 + w1 * w1 + w2 * w2 + w3 * w3 + w4 * w4)
-    s = sigma(params, math.sqrt(t1 * t1 + t2 * t2 + t3 * t3))
-    n1 = t1 - g * w1 - s * t1
-    n2 = t2 - g * params.gamma_m * w2 - s * t2
-    n3 = t3 - g * w3 - s * t3
+    new, projected = _theta_step(params, theta, w1, w2, w3, g)
     n4 = residual - params.gamma_residual * g * w4
-    p1 = n1 if n1 >= 0.0 else 0.0
-    p3 = n3 if n3 <= 0.0 else 0.0
-    p2 = min(max(n2, params.m_min), params.m_max)
     p4 = min(max(n4, max(params.residual_lo, floor)), params.residual_hi)
-    if not (math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3) and math.isfinite(p4)):
+    if not (math.isfinite(new[0]) and math.isfinite(new[1]) and math.isfinite(new[2]) and math.isfinite(p4)):
         return theta, residual, DIVERGED
-    return (p1, p2, p3), p4, PROJECTED if (p1 != n1 or p2 != n2 or p3 != n3 or p4 != n4) else 0
+    return new, p4, PROJECTED if (projected or p4 != n4) else 0
 
 
 def _step_paired(params: ControllerParams, state: ControllerState,
@@ -296,15 +299,10 @@ def _step_paired(params: ControllerParams, state: ControllerState,
     lag = state.lag
     lp = params.lag
     if lag is not None and lp is not None:
-        if not inp.motor_fresh:
-            lag = lag._replace(x_prev=math.nan)
-        elif n >= lp.transports[-1]:
-            lag = lagmod.update(lp, lag, inp.motor, tuple(-history[-i][1] for i in range(1, lp.transports[-1] + 1)))
-        else:
-            lag = lag._replace(x_prev=inp.motor)
-        d_float = min(max(lagmod.delay_ticks(lag) + residual / params.period_s, float(lag.n)), float(params.ring))
-    else:
-        d_float = float(params.delay_ticks)
+        depth = lp.transports[-1]
+        commands = tuple([-history[-i][1] for i in range(1, depth + 1)]) if n >= depth else ()
+        lag = lagmod.observe(lp, lag, inp.motor, inp.motor_fresh, commands)
+    d_float = _delay(params, lag, residual)
     d = max(1, round(d_float))
     if params.adapts:
         flags |= ADAPT_SKIPPED

@@ -94,6 +94,16 @@ def drive_lag_s(state: LagState, period_s: float) -> float:
     return 0.0 if state.beta >= 1.0 else -period_s / math.log1p(-state.beta)
 
 
+def observe(params: LagParams, state: LagState, motor: float, fresh: bool, commands: tuple[float, ...]) -> LagState:
+    """One tick's motor sample: ``update`` when it is fresh and ``commands`` (newest first) go
+    back far enough; a stale sample breaks the pair, an early one only starts it."""
+    if not fresh:
+        return state._replace(x_prev=math.nan)
+    if len(commands) < params.transports[-1]:
+        return state._replace(x_prev=motor)
+    return update(params, state, motor, commands)
+
+
 def update(params: LagParams, state: LagState, motor: float, commands: tuple[float, ...]) -> LagState:
     """One fresh motor sample ``motor`` = x(k); ``commands[i]`` = v(k−1−i), newest first (at
     least max(transports) of them). A NaN sample breaks the pair: the next one starts again."""

@@ -9,7 +9,6 @@ models).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from typing import Any, Callable, NamedTuple
 
@@ -36,7 +35,7 @@ class Controller:
     # (preview, switch) s ahead of the tick's time, before the step (adaptive.horizon); None:
     # both delay_ticks periods
     horizon: Callable[[Any], tuple[float, float]] | None = None
-    # the lag estimate in the state: (τ̂ s, transport ticks, D ticks, residual s), None without one
+    # the lag estimate in the state: (τ̂ s, transport ticks, D ticks, residual s); None: preview_s fixed
     lag: Callable[[Any], tuple[float, int, float, float] | None] | None = None
     lag_params: lagmod.LagParams | None = None   # a rival mode's own estimate (with_lag), for the metadata
     lag_gamma: float = 0.0                        # with_lag's gamma_delay
@@ -46,11 +45,13 @@ def adaptive_family(params: ad.ControllerParams, feedback: fbk.FeedbackParams) -
     if not feedback.active:   # exactly adaptive.step: bit-identical to logs without feedback
         return Controller(params.mode.value, params, ad.initial_state, ad.step,
                           lambda s: tuple(Backlash.from_theta(s.theta)), params.delay_ticks,
-                          horizon=lambda s: ad.horizon(params, s), lag=lambda s: ad.lag_estimate(params, s))
+                          horizon=lambda s: ad.horizon(params, s),
+                          lag=(lambda s: ad.lag_estimate(params, s)) if params.lag is not None else None)
     return Controller(params.mode.value, params, fbk.adaptive_initial_state,
                       lambda p, s, i: fbk.adaptive_step(p, feedback, s, i),
                       lambda s: tuple(Backlash.from_theta(s.inner.theta)), params.delay_ticks, feedback,
-                      horizon=lambda s: ad.horizon(params, s.inner), lag=lambda s: ad.lag_estimate(params, s.inner))
+                      horizon=lambda s: ad.horizon(params, s.inner),
+                      lag=(lambda s: ad.lag_estimate(params, s.inner)) if params.lag is not None else None)
 
 
 def hysteresis(params: hy.HysteresisParams) -> Controller:
@@ -93,13 +94,7 @@ def with_lag(ctrl: Controller, lp: lagmod.LagParams, gamma_delay: float = 0.0) -
         return LagWrapped(ctrl.initial_state(params, motor), lagmod.initial(lp), ())
 
     def step(params: Any, s: LagWrapped, inp: ad.ControllerInput) -> tuple[LagWrapped, ad.ControllerOutput]:
-        lag = s.lag
-        if not inp.motor_fresh:
-            lag = lag._replace(x_prev=math.nan)
-        elif len(s.commands) >= depth:
-            lag = lagmod.update(lp, lag, inp.motor, s.commands)
-        else:
-            lag = lag._replace(x_prev=inp.motor)
+        lag = lagmod.observe(lp, s.lag, inp.motor, inp.motor_fresh, s.commands)
         d = max(1, round(lagmod.delay_ticks(lag)))
         inner = s.inner
         history = getattr(inner, "history", None)

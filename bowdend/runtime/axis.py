@@ -71,7 +71,7 @@ class Axis:
         self.controller = build.controller(cfg, self.peak_velocity)
         self.params = self.controller.params
         # preview_s auto: the adaptive family's own estimate, or a rival mode's (modes.with_lag)
-        self.lag_estimated = getattr(self.params, "lag", None) is not None or self.controller.lag_params is not None
+        self.lag_estimated = self.controller.lag is not None
         self.logs_preview = bool(getattr(self.params, "paired", False)) or self.lag_estimated   # /bowdend/preview
         self.initial_est = tuple(Backlash.from_theta(build.controller_params(cfg).initial))
         self.motor = build.motor(cfg)

@@ -46,7 +46,7 @@ def delay_ticks(cfg: Config) -> int:
     """D of docs/control.md, Eqn 7: the ticks between a command and the sample it shows in
     (preview_s auto: the start value of the estimate, the transport ticks)."""
     c = cfg.controller
-    preview = 0.0 if isinstance(c.preview_s, str) else c.preview_s
+    preview = 0.0 if preview_auto(cfg) else float(c.preview_s)
     return c.transport_ticks + round(preview * cfg.loop.rate_hz)
 
 
