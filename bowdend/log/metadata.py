@@ -87,20 +87,18 @@ def controller_json(meta: Mapping[str, str]) -> dict[str, Any]:
     if not text:
         raise UsageError("the log has no 'controller' metadata (written by a bowdend older than 0.1?): "
                          "cannot rebuild the controller")
+    return _object(meta, "controller")
+
+
+def _object(meta: Mapping[str, str], key: str) -> dict[str, Any]:
+    """The JSON object of metadata ``key``; a UsageError when it is not one."""
     try:
-        raw = json.loads(text)
+        raw = json.loads(meta[key])
     except json.JSONDecodeError as exc:
-        raise UsageError(f"the log's 'controller' metadata is not JSON: {exc}") from None
+        raise UsageError(f"the log's '{key}' metadata is not JSON: {exc}") from None
     if not isinstance(raw, dict):
-        raise UsageError("the log's 'controller' metadata is not a JSON object")
+        raise UsageError(f"the log's '{key}' metadata is not a JSON object")
     return raw
-
-
-def _feedback_json(meta: Mapping[str, str]) -> Any:
-    try:
-        return json.loads(meta["controller_feedback"])
-    except json.JSONDecodeError as exc:
-        raise UsageError(f"the log's 'controller_feedback' metadata is not JSON: {exc}") from None
 
 
 def mode_of(meta: Mapping[str, str]) -> str | None:
@@ -210,7 +208,7 @@ def controller_from_metadata(meta: Mapping[str, str]) -> modes.Controller:
             params = rebuild(ad.ControllerParams, raw)
             feedback = fbk.OFF
             if meta.get("controller_feedback"):
-                feedback = rebuild(fbk.FeedbackParams, _feedback_json(meta), "controller_feedback")
+                feedback = rebuild(fbk.FeedbackParams, _object(meta, "controller_feedback"), "controller_feedback")
             return modes.adaptive_family(params, feedback)
         rival = None
         if mode == "hysteresis":
@@ -220,14 +218,11 @@ def controller_from_metadata(meta: Mapping[str, str]) -> modes.Controller:
         if rival is not None:
             if not meta.get("controller_lag"):
                 return rival
-            try:
-                lag = json.loads(meta["controller_lag"])
-            except json.JSONDecodeError as exc:
-                raise UsageError(f"the log's 'controller_lag' metadata is not JSON: {exc}") from None
-            if not isinstance(lag, dict) or not isinstance(lag.get("params"), dict):
-                raise UsageError("the log's 'controller_lag' metadata is not an object with params")
-            return modes.with_lag(rival, rebuild(LagParams, lag["params"], "controller_lag"),
-                                  float(lag.get("gamma_delay", 0.0)))
+            lag = _object(meta, "controller_lag")
+            gamma_delay = lag.get("gamma_delay", 0.0)
+            if not isinstance(lag.get("params"), dict) or not isinstance(gamma_delay, (int, float)):
+                raise UsageError("the log's 'controller_lag' metadata is not {params: {...}, gamma_delay: number}")
+            return modes.with_lag(rival, rebuild(LagParams, lag["params"], "controller_lag"), float(gamma_delay))
     except UsageError as exc:
         raise UsageError(f"{exc}{version}") from None
     raise UsageError(f"this log ran controller.mode {mode!r}, which this bowdend does not know{version}")

@@ -268,3 +268,10 @@ class McapSink:
         self.stream.flush()
 
 
+def tick_sink(stream: Any, **kwargs: Any) -> McapSink:
+    """A :class:`McapSink` of bowdend's own log: the /bowdend/tick channel and schema, the other
+    channels as ``kwargs`` ask (what ``write_log`` writes; the writer thread's class may encode
+    the tick otherwise and names its own)."""
+    return McapSink(stream, schema_name=schema.SCHEMA_NAME, schema_encoding=schema.SCHEMA_ENCODING,
+                    schema_data=schema.SCHEMA_TEXT.encode(), message_encoding=schema.MESSAGE_ENCODING,
+                    topic=schema.TOPIC, encode=schema.encode, **kwargs)

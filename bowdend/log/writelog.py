@@ -10,7 +10,7 @@ from typing import Iterable
 
 from bowdend.log import schema
 from bowdend.log.logfiles import open_log_file
-from bowdend.log.sink import _COMPRESSION, McapSink, _check_metadata, _clock_metadata
+from bowdend.log.sink import _COMPRESSION, _check_metadata, _clock_metadata, tick_sink
 
 
 @dataclass(frozen=True)
@@ -58,17 +58,11 @@ def write_log(
     off, clock = _clock_metadata(offset_ns)
     t0 = time.perf_counter_ns()
     with open_log_file(path) as f:
-        sink = McapSink(
+        sink = tick_sink(
             f,
             metadata=_check_metadata(metadata),
             chunk_size=chunk_size,
             compression=compression,
-            schema_name=schema.SCHEMA_NAME,
-            schema_encoding=schema.SCHEMA_ENCODING,
-            schema_data=schema.SCHEMA_TEXT.encode(),
-            message_encoding=schema.MESSAGE_ENCODING,
-            topic=schema.TOPIC,
-            encode=schema.encode,
             offset_ns=off,
             clock_metadata=clock,
             tension=tension,

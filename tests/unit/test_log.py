@@ -863,13 +863,11 @@ def test_a_symlink_at_the_log_path_is_refused_not_written_through(tmp_path):
 
 
 def _sink_file(write) -> bytes:
-    from bowdend.log.sink import McapSink
+    from bowdend.log.sink import tick_sink
     buf = io.BytesIO()
-    sink = McapSink(buf, metadata=META, chunk_size=4096, compression="zstd", schema_name=schema.SCHEMA_NAME,
-                    schema_encoding=schema.SCHEMA_ENCODING, schema_data=schema.SCHEMA_TEXT.encode(),
-                    message_encoding=schema.MESSAGE_ENCODING, topic=schema.TOPIC, encode=schema.encode,
-                    offset_ns=-5_000_000, clock_metadata={"wall_minus_monotonic_ns": "-5000000"},
-                    max_chunk_age_ns=200_000_000, tension=True)
+    sink = tick_sink(buf, metadata=META, chunk_size=4096, compression="zstd", offset_ns=-5_000_000,
+                     clock_metadata={"wall_minus_monotonic_ns": "-5000000"}, max_chunk_age_ns=200_000_000,
+                     tension=True)
     write(sink)
     sink.finish()
     return buf.getvalue()

@@ -18,7 +18,7 @@ from bowdend.log.channels import has_channel, read_events, read_preview, read_te
 from bowdend.log.proc import BATCH, ProcessLogWriter
 from bowdend.log.reader import read_ticks
 from bowdend.log.schema import EventRecord, PreviewRecord, TickRecord
-from bowdend.log.sink import PREVIEW, TICK, McapSink
+from bowdend.log.sink import PREVIEW, TICK, McapSink, tick_sink
 from bowdend.log.writer import TickLogWriter, write_log
 from bowdend.runtime.logfile import open_writer
 
@@ -198,11 +198,9 @@ def test_write_log_and_open_writer_take_the_preview_flag(tmp_path):
 
 def _sink_file(write, preview_on: bool = True) -> tuple[bytes, McapSink]:
     buf = io.BytesIO()
-    sink = McapSink(buf, metadata={}, chunk_size=4096, compression="zstd", schema_name=schema.SCHEMA_NAME,
-                    schema_encoding=schema.SCHEMA_ENCODING, schema_data=schema.SCHEMA_TEXT.encode(),
-                    message_encoding=schema.MESSAGE_ENCODING, topic=schema.TOPIC, encode=schema.encode,
-                    offset_ns=-5_000_000, clock_metadata={"wall_minus_monotonic_ns": "-5000000"},
-                    max_chunk_age_ns=200_000_000, preview=preview_on)
+    sink = tick_sink(buf, metadata={}, chunk_size=4096, compression="zstd", offset_ns=-5_000_000,
+                     clock_metadata={"wall_minus_monotonic_ns": "-5000000"}, max_chunk_age_ns=200_000_000,
+                     preview=preview_on)
     write(sink)
     sink.finish()
     return buf.getvalue(), sink
