@@ -99,6 +99,32 @@ def test_verify_fails_naming_the_tick_of_an_altered_command(logs, tmp_path, caps
     assert code == 1 and json.loads(out)["verify"]["first_difference"]["tick"] == recs[i].tick
 
 
+def test_verify_of_a_log_that_lost_preview_rows_says_so(logs, tmp_path):
+    """A /bowdend/preview row the writer dropped (a full queue) leaves its tick's switch velocity
+    unknown: that tick is not compared and the report says why; rows lost at a cut tail shorten
+    what is checked."""
+    from bowdend.analysis.verify import verify
+    from bowdend.log import channels
+    t = read_ticks(logs["adaptive"])
+    run = t["tick"][t["phase"] == Phase.RUNNING].astype(np.int64)
+    gone = {int(run[len(run) // 2])}
+    real = channels.read_preview
+
+    def without(path, ticks):
+        rows = real(path)
+        return rows[~np.isin(rows["tick"].astype(np.int64), sorted(ticks))]
+    try:
+        channels.read_preview = lambda path: without(path, gone)
+        res = verify(t)
+        assert any("dropped by the log writer" in n for n in res.notes)
+        assert res.mismatch is None or res.mismatch.tick > min(gone)
+        gone = set(run[-5:].tolist())
+        res = verify(t)
+        assert res.ok and res.checked == len(run) - 5 and any("the log was cut" in n for n in res.notes)
+    finally:
+        channels.read_preview = real
+
+
 # ----------------------------------------------------- --verify of the rival modes and feedback
 
 FB = "controller.feedback={kp: 0.3, ki: 30, limit: 0.15}"

@@ -215,6 +215,9 @@ def test_log_metadata_is_written_and_read_back_by_one_module():
     assert tuple(rmeta) == tuple(k for k in md.KEYS if k != "controller_feedback")
     back = md.controller_from_metadata(rmeta)
     assert back.lag_params == rival.lag_params and back.lag_gamma == rival.lag_gamma and back.params == rival.params
+    for bad in ("[1]", "{", '{"params": {}}', '{"params": 3}', '{"params": {"period_s": 0.001}, "gamma_delay": "x"}'):
+        with pytest.raises(UsageError, match="controller_lag"):   # a crafted log: an error, no traceback
+            md.controller_from_metadata({**rmeta, "controller_lag": bad})
     assert md.mode_of(meta) == params.mode.value and md.mode_label(meta) == params.mode.value + "+fb"
     again = md.controller_from_metadata(meta)
     assert again.params == params and again.feedback == fb and again.mode == ctl.mode
