@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bowdend import yamlsafe
+from bowdend.config_axes import OWN, SINGLE, AxisConfig, parse_axes
 from bowdend.config_build import build
 from bowdend.config_checks import _check_interface, _cross_checks, _protocol_settings  # noqa: F401
 from bowdend.config_schema import (  # noqa: F401 - the sections, re-exported
@@ -64,6 +65,30 @@ def _parse(text: str, source: str) -> Config:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(source, "", "the top level must be a mapping")
+    if "axes" not in data:
+        cfg = _parse_one(data, source, text)
+        return dataclasses.replace(cfg, axes=(AxisConfig(SINGLE, cfg),))
+    axes = parse_axes(data, source, lambda mapping, own_text: _parse_one(mapping, source, own_text))
+    _check_axes(axes, source)
+    return dataclasses.replace(axes[0].cfg, text=text, axes=tuple(axes), multi=True)
+
+
+def _check_axes(axes: list[AxisConfig], source: str) -> None:
+    """What one axis alone cannot say: a stream port or a live view taken twice."""
+    ports: dict[tuple[str, int], str] = {}
+    for i, ax in enumerate(axes):
+        r = ax.cfg.reference
+        if r.kind == "stream":
+            other = ports.setdefault((r.host, r.port), ax.name)
+            if other != ax.name:
+                raise ConfigError(source, f"axes[{i}].reference.port",
+                                  f"{r.host}:{r.port} is axis {other}'s stream already: each axis needs its own port")
+
+
+def _parse_one(data: dict, source: str, text: str) -> Config:
+    """One axis's mapping (the one-axis form of a file) → its Config, every check run."""
+    if "axes" in data:
+        raise ConfigError(source, "axes", "an axis cannot hold axes")
     cfg = build(Config, data, source)
     from bowdend.drivers import registry
     motor = dataclasses.replace(cfg.motor, settings=_protocol_settings(cfg.motor, registry.MOTORS, source, "motor"))
@@ -106,6 +131,25 @@ def load(path: str | Path | None) -> Config:
 CWD_PATH_KEYS = frozenset({"reference.path"})
 
 
+def _target(cfg: Config, data: dict, key: str) -> tuple[dict, list[str]]:
+    """The mapping a ``--set`` key lands in and the key's parts within it: ``axis.NAME.…``
+    is that axis's entry (``axis.axis0.…`` the top of a one-axis file)."""
+    parts = key.split(".")
+    names = [ax.name for ax in cfg.axes] or [SINGLE]
+    if parts[0] == "axis":
+        if len(parts) < 3 or parts[1] not in names:
+            raise ConfigError("--set", key[:60], f"expected axis.NAME.SECTION.KEY=VALUE with NAME one of "
+                              f"{', '.join(names)}")
+        if not cfg.multi:
+            return data, parts[2:]
+        entry = next(e for e in data["axes"] if isinstance(e, dict) and e.get("name") == parts[1])
+        return entry, parts[2:]
+    if cfg.multi and parts[0] in OWN:
+        raise ConfigError("--set", key[:60], f"each axis has its own {parts[0]}: say axis.NAME.{key} "
+                          f"(NAME one of {', '.join(names)})")
+    return data, parts
+
+
 def override(cfg: Config, assignments: list[str]) -> Config:
     """Apply ``section.key=value`` (value parsed as YAML, by the same hardened reader as a
     file) and re-validate everything."""
@@ -114,15 +158,15 @@ def override(cfg: Config, assignments: list[str]) -> Config:
         key, sep, raw = a.partition("=")
         if not sep:
             raise ConfigError("--set", key[:60], "override must look like section.key=value")
-        node = data
-        parts = key.split(".")
+        node, parts = _target(cfg, data, key)
+        inner = ".".join(parts)
         for part in parts[:-1]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(cfg.source, key, f"{part} is not a mapping")
         try:
             value = yamlsafe.load(raw)
-            if key in CWD_PATH_KEYS and isinstance(value, str) and value and not Path(value).is_absolute():
+            if inner in CWD_PATH_KEYS and isinstance(value, str) and value and not Path(value).is_absolute():
                 value = str(Path.cwd() / value)     # typed at a shell: relative to where it was typed
             node[parts[-1]] = value
         except yamlsafe.YamlInputError as exc:

@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from bowdend.config_axes import AxisConfig
+
 EMBEDDED = "<embedded default>"
 
 
@@ -266,6 +268,10 @@ class Config:
     live: LiveConfig = LiveConfig()
     source: str = field(default=EMBEDDED, metadata=_INTERNAL)  # where it was read from
     text: str = field(default="", metadata=_INTERNAL)          # the YAML as read, for the log
+    # The cables, each a one-axis Config (bowdend.config_axes); multi: the file used ``axes:``
+    # (its log channels are then /bowdend/<name>/…; the one-axis form keeps /bowdend/tick).
+    axes: tuple[AxisConfig, ...] = field(default=(), metadata=_INTERNAL)
+    multi: bool = field(default=False, metadata=_INTERNAL)
 
     @property
     def period_s(self) -> float:

@@ -124,6 +124,13 @@ class Axis:
         self.win: collections.deque[tuple[float, int]] = collections.deque(
             maxlen=max(1, math.ceil(10.0 * rate / WINDOW_BLOCK)))
         self._win_sq, self._win_n = 0.0, 0
+        # set by bowdend.runtime.buses: this tick's outgoing frames on the motor's and the
+        # encoder's bus, the motor's bus itself (the safe stop), and both buses' names
+        self.tx: list[can.Message] = []
+        self.jtx: list[can.Message] = []
+        self.motor_bus: Any = None
+        self.bus_keys: tuple[str, str] = ("", "")
+        self.log: Any = None            # the log writer's view of this axis's channels (writer.axis(i))
         self.warned = 0                 # drive warnings logged so far (adapter.warnings)
         self.said_cleared = False
 
@@ -356,6 +363,11 @@ class Axis:
 
     def reference_ended(self, t_s: float) -> bool:
         return self.source is not None and self.source.ended(t_s)
+
+    def reference_ends(self) -> bool:
+        """Whether this axis's reference ends the run by itself (a file played once, then held)."""
+        r = self.live_cfg.reference
+        return r.kind == "file" and not r.repeat and r.hold_s is not None
 
     def tracking_faults(self) -> list[str]:
         """After the command is out: statistics, and what this tick's result means for the

@@ -186,13 +186,9 @@ def bitrate(cfg: Config) -> int:
 
 
 def check_bus_load(cfg: Config) -> None:
-    if cfg.can.get("interface") in SIMULATED_INTERFACES:
-        return
-    share, fps = bus_load(cfg)
-    if share > cfg.safety.max_bus_load:
-        raise ConfigError(cfg.source, "loop.rate_hz",
-                          f"cyclic traffic of {fps} frames/s needs {share:.0%} of a "
-                          f"{bitrate(cfg)} bit/s bus, above safety.max_bus_load {cfg.safety.max_bus_load:.0%}")
+    """Every bus of every axis fits its bitrate and no two devices share an id (bowdend.runtime.bustopo)."""
+    from bowdend.runtime import bustopo
+    bustopo.check(cfg)
 
 
 SIM_HINT = "`bowdend run` without -c runs the simulated rig"
@@ -206,13 +202,14 @@ def _short(value: object, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
-def open_bus(cfg: Config, can_args: dict | None = None) -> can.BusABC:
+def open_bus(cfg: Config, can_args: dict | None = None, key: str | None = None) -> can.BusABC:
     """can.Bus(**can): any python-can interface works by configuration alone. An interface
     that is not there (or that python-can cannot use here) is the operator's to fix: a
     ConfigError (exit 2) naming the key, before any CAN traffic; any other failure to open
     is a BusError (exit 1)."""
     args = cfg.can if can_args is None else can_args
-    key = "can" if can_args is None or can_args is cfg.can else "joint.can"
+    if key is None:
+        key = "can" if can_args is None or can_args is cfg.can else "joint.can"
     name, channel = args.get("interface"), args.get("channel")
     try:
         return can.Bus(**args)

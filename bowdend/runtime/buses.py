@@ -1,5 +1,5 @@
-"""The loop's buses: one FrameIO per CAN bus (the motors' and, with ``joint.can``, the joint
-encoders' own), the routes of every axis on them, and the SYNC each bus gets per tick."""
+"""The loop's buses: one FrameIO per CAN bus the axes name (bowdend.runtime.bustopo), the
+routes of every axis on it, each axis's outgoing frames, and the SYNC each bus gets per tick."""
 
 from __future__ import annotations
 
@@ -11,34 +11,57 @@ import can
 from bowdend.config import Config
 from bowdend.drivers import cia301
 from bowdend.drivers.base import EXTENDED
+from bowdend.runtime.bustopo import bus_key, joint_args, motor_args
 from bowdend.runtime.canio import FrameIO
 
 
 class Buses:
-    def __init__(self, cfg: Config, bus: can.BusABC, joint_bus: can.BusABC | None, axes: list[Any], log: Any) -> None:
+    """Per bus: its FrameIO, the frames the axes put out this tick (each axis appends to its
+    ``tx`` (its motor's bus) and ``jtx`` (its encoder's)) and its SYNC, sent last."""
+
+    def __init__(self, cfg: Config, opened: dict[str, can.BusABC], fallback: can.BusABC, axes: list[Any],
+                 log: Any) -> None:
         self.cfg, self.log = cfg, log
-        motor_routes: dict = {}
-        joint_routes: dict = {}
+        keys: list[str] = []
+        args: dict[str, dict] = {}
+        routes: dict[str, dict] = {}
+        sync_needed: dict[str, bool] = {}
+        encoders: set[str] = set()
         for ax in axes:
+            mk, jk = bus_key(motor_args(ax.cfg)), bus_key(joint_args(ax.cfg))
             m, j = ax.routes()
-            motor_routes.update(m)
-            joint_routes.update(j)
-        if joint_bus is None or joint_bus is bus:     # one bus for both (the usual rig)
-            self.motor_io = self.joint_io = self._frame_io(bus, cfg.can, {**motor_routes, **joint_routes})
-            self.ios = [self.motor_io]
-        else:                                          # joint.can: the encoder on a bus of its own
-            self.motor_io = self._frame_io(bus, cfg.can, motor_routes)
-            self.joint_io = self._frame_io(joint_bus, cfg.joint.can or {}, joint_routes)
-            self.ios = [self.motor_io, self.joint_io]
-        self.shared = self.motor_io is self.joint_io
-        sync = cia301.encode_sync()
-        motor_sync = any(ax.motor.needs_sync for ax in axes)
-        self.motor_sync = [sync] if motor_sync and not self.shared else []
-        # SYNC when a device needs it; also always for the in-process simulated rig (its
-        # time advances on SYNC) and with loop.sync: always (a rig simulated in another process).
+            for key, a, r, needs in ((mk, motor_args(ax.cfg), m, ax.motor.needs_sync),
+                                     (jk, joint_args(ax.cfg), j, ax.encoder.needs_sync)):
+                if key not in args:
+                    keys.append(key)
+                    args[key], routes[key], sync_needed[key] = a, {}, False
+                routes[key].update(r)
+                sync_needed[key] = sync_needed[key] or needs
+            encoders.add(jk)
+            ax.bus_keys = (mk, jk)
+        # SYNC when a device needs it; also on every encoder's bus for the in-process simulated
+        # rig (its time advances on SYNC) and with loop.sync: always (a rig simulated elsewhere).
         want = cfg.loop.sync == "always" or cfg.sim.enabled
-        self.joint_sync = [sync] if (any(ax.encoder.needs_sync for ax in axes) or want
-                                     or (motor_sync and not self.motor_sync)) else []
+        sync = cia301.encode_sync()
+        self.ios: list[FrameIO] = []
+        self.outs: list[list[can.Message]] = []      # per bus: the motors' frames, then
+        self.jouts: list[list[can.Message]] = []     # the encoders' (today's order on a shared bus)
+        self.syncs: list[list[can.Message]] = []
+        self.bus_of: dict[str, can.BusABC] = {}
+        index: dict[str, int] = {}
+        for key in keys:
+            bus = opened.get(key, fallback)
+            self.bus_of[key] = bus
+            index[key] = len(self.ios)
+            self.ios.append(self._frame_io(bus, args[key], routes[key]))
+            self.outs.append([])
+            self.jouts.append([])
+            self.syncs.append([sync] if sync_needed[key] or (want and key in encoders) else [])
+        for ax in axes:
+            mk, jk = ax.bus_keys
+            ax.tx, ax.jtx, ax.motor_bus = self.outs[index[mk]], self.jouts[index[jk]], self.bus_of[mk]
+        self.motor_io = self.ios[index[axes[0].bus_keys[0]]]
+        self.shared = len(self.ios) == 1
 
     def _frame_io(self, bus: can.BusABC, can_args: dict, routes: dict) -> FrameIO:
         if can_args.get("interface") == "socketcan" and "can_filters" not in can_args:
@@ -49,13 +72,17 @@ class Buses:
         return FrameIO(bus, routes, self.log, self.cfg.loop.rate_hz, self.cfg.safety.can_error_limit,
                        self.cfg.safety.send_error_limit)
 
-    def send(self, frames: list[can.Message], joint_frames: list[can.Message]) -> None:
-        """This tick's frames, back to back, each bus's SYNC last."""
-        if self.shared:
-            self.motor_io.send(frames + joint_frames + self.joint_sync)
-        else:
-            self.motor_io.send(frames + self.motor_sync)
-            self.joint_io.send(joint_frames + self.joint_sync)
+    def send(self) -> None:
+        """This tick's frames, bus by bus, every axis's back to back, each bus's SYNC last."""
+        for io, out, jout, sync in zip(self.ios, self.outs, self.jouts, self.syncs):
+            io.send(out + jout + sync)
+            out.clear()
+            jout.clear()
+
+    def clear(self) -> None:
+        """Drop the motor frames the axes put out this tick (a command the last guard refused)."""
+        for out in self.outs:
+            out.clear()
 
     def received(self) -> int:
         return self.ios[0].received if len(self.ios) == 1 else sum(io.received for io in self.ios)

@@ -26,6 +26,7 @@ from bowdend.log import schema
 from bowdend.log.writer import TickLogWriter
 from bowdend.runtime.axis import Axis
 from bowdend.runtime.buses import Buses
+from bowdend.runtime.bustopo import bus_key, joint_args
 from bowdend.runtime.logfile import open_writer
 from bowdend.runtime.safestop import STOP_REPEAT_S, emergency_stop
 from bowdend.runtime.canio import MAX_DRAIN
@@ -55,7 +56,7 @@ class Phase(IntEnum):
 
 class Daemon:
     def __init__(self, cfg: Config, bus: can.BusABC, *, joint_bus: can.BusABC | None = None,
-                 duration: float | None = None,
+                 buses: dict[str, can.BusABC] | None = None, duration: float | None = None,
                  log_path: str | Path | None = None, retention_glob: str | None = None, realtime: bool = True,
                  sinks: list | None = None, after_tick=None,
                  clock=time.monotonic_ns, sleep=time.sleep) -> None:
@@ -66,8 +67,8 @@ class Daemon:
         self.log = events.get()
         self.period_ns = round(1e9 / cfg.loop.rate_hz)
         self._now = TickClock()
-        self.axes = [Axis(cfg, "axis0", self._now, self.period_ns)]
-        self.axis = self.axes[0]        # the first (today: the only) cable
+        self.axes = [Axis(a.cfg, a.name, self._now, self.period_ns) for a in cfg.axes]
+        self.axis = self.axes[0]        # the first cable (the only one of a one-axis config)
         # setpoints from other programs and changes at run time (bowdend set)
         self.inputs = Inputs(cfg, self.axes, sinks or [], self.log)
         self._missed_ticks = max(MISSED_BLOCK, math.ceil(cfg.safety.missed_window_s * cfg.loop.rate_hz))
@@ -96,9 +97,14 @@ class Daemon:
         # np.full writes every page now, not on the loop thread over the first 131 s (RSS stays flat)
         self._step_ring = np.full(STEP_RING, 0, dtype=np.int64)
         self._late_ring = np.full(STEP_RING, 0, dtype=np.int64)
-        self.buses = Buses(cfg, bus, joint_bus, self.axes, self.log)
+        # the buses by name (bowdend.runtime.bustopo.bus_key): ``bus`` is the top-level ``can``,
+        # ``joint_bus`` the first axis's ``joint.can``, ``buses`` any other an axis names
+        opened = dict(buses or {})
+        opened.setdefault(bus_key(cfg.can), bus)
+        if joint_bus is not None:
+            opened.setdefault(bus_key(joint_args(self.axis.cfg)), joint_bus)
+        self.buses = Buses(cfg, opened, bus, self.axes, self.log)
         self.ios, self.motor_io = self.buses.ios, self.buses.motor_io
-        self._joint_out: list[can.Message] = []
         self._handlers = {Phase.STARTING: self._starting, Phase.ENABLING: self._enabling,
                           Phase.RUNNING: self._running, Phase.STOPPING: self._stopping}
         self.latest: schema.TickRecord | None = None
@@ -129,52 +135,63 @@ class Daemon:
     def _elapsed_s(self, wake: Wake) -> float:
         return (wake.tick - self.phase_started) * self.period_ns / 1e9
 
-    def _fault(self, reason: str) -> None:
+    def _fault(self, reason: str, ax: Axis | None = None) -> None:
+        """The run stops, every axis with it (the cables usually share a mechanism); with
+        several axes the reason names the one that faulted."""
+        if ax is not None and self.cfg.multi:
+            reason = f"axis {ax.name}: {reason}"
         if self.result.fault is None:
             self.result.fault = reason
-            self.log.error("fault", reason=reason, phase=self.phase.name.lower())
+            self.result.fault_axis = ax.name if ax is not None else None
+            self.log.error("fault", reason=reason, phase=self.phase.name.lower(),
+                           **({"axis": ax.name} if ax is not None and self.cfg.multi else {}))
         self.request_stop(f"fault: {reason}")
+
+    def _named(self, ax: Axis, what: str) -> str:
+        return f"axis {ax.name} {what}" if self.cfg.multi else what
 
     def _check(self, ax: Axis) -> None:
         """An axis's device and gate faults, and what its drive has to say (once)."""
         for reason in ax.faults():
-            self._fault(reason)
+            self._fault(reason, ax)
         for w in ax.new_warnings():
             self.log.warning("drive_warning", node=ax.motor_gate.name, warning=w)
 
-    def _starting(self, wake: Wake) -> list[can.Message]:
-        frames: list[can.Message] = []
+    def _starting(self, wake: Wake) -> None:
         for ax in self.axes:
             if wake.tick == self.phase_started:
-                frames += ax.motor.start_frames()
-                self._joint_out += ax.encoder.start_frames()
-            frames += ax.motor.poll_frames()
+                ax.tx += ax.motor.start_frames()
+                ax.jtx += ax.encoder.start_frames()
+            ax.tx += ax.motor.poll_frames()
             self._check(ax)
             ax.command = ax.motor.position if ax.motor.position is not None else NAN
         if self.result.fault is None and all(ax.confirmed() for ax in self.axes):
             for ax in self.axes:
                 slow = ax.slow_device() or ax.reference_fault()
                 if slow:
-                    self._fault(slow)
-                    return frames
-            enable: list[can.Message] = []
+                    self._fault(slow, ax)
+                    return
+            enable: list[tuple[Axis, list[can.Message]]] = []
             for ax in self.axes:                # every axis or none
                 try:
-                    enable += ax.enable()
+                    enable.append((ax, ax.enable()))
                 except CommandRejected as exc:
-                    self._fault(f"motor at start: {exc}")
-                    return frames
+                    self._fault(f"motor at start: {exc}", ax)
+                    return
                 ax.command = ax.hold
+            for ax, frames in enable:
+                ax.tx += frames
             self.result.commanded = True
             self._enter(Phase.ENABLING, wake)
-            return frames + enable
+            return
         if self._elapsed_s(wake) > self.cfg.safety.startup_timeout and self.result.fault is None:
-            missing = [m for ax in self.axes for m in ax.missing()]
-            what = " and ".join(missing) if missing else "the devices at a rate the loop can use"
-            self._fault(f"no feedback from {what} within {self.cfg.safety.startup_timeout} s")
-        return frames
+            missing = [(ax, m) for ax in self.axes for m in ax.missing()]
+            what = " and ".join(self._named(ax, m) for ax, m in missing) if missing else \
+                "the devices at a rate the loop can use"
+            self._fault(f"no feedback from {what} within {self.cfg.safety.startup_timeout} s",
+                        missing[0][0] if missing else None)
 
-    def _enabling(self, wake: Wake) -> list[can.Message]:
+    def _enabling(self, wake: Wake) -> None:
         for ax in self.axes:
             self._check(ax)
             note = ax.cleared_fault()
@@ -185,16 +202,17 @@ class Daemon:
             self.run_tick0 = wake.tick
             for ax in self.axes:
                 ax.start_tracking()
-            return self._running(wake)
-        if self._elapsed_s(wake) > self.cfg.motor.enable_timeout_s:
-            states = ", ".join(ax.drive_state() for ax in self.axes if not ax.motor.is_enabled())
-            self._fault(f"drive did not enter closed-loop control within {self.cfg.motor.enable_timeout_s} s "
-                        f"(axis state {states})")
-        frames: list[can.Message] = []
+            self._running(wake)
+            return
+        late = [ax for ax in self.axes if self._elapsed_s(wake) > ax.cfg.motor.enable_timeout_s
+                and not ax.motor.is_enabled()]
+        if late:
+            states = ", ".join(self._named(ax, ax.drive_state()) for ax in late)
+            self._fault(f"drive did not enter closed-loop control within {late[0].cfg.motor.enable_timeout_s} s "
+                        f"(axis state {states})", late[0])
         for ax in self.axes:
             ax.command = ax.hold
-            frames += ax.out.command_frames(ax.hold)
-        return frames
+            ax.tx += ax.out.command_frames(ax.hold)
 
     def _run_time_s(self, tick: int) -> float:
         """Time since RUNNING began, on the tick grid (what the reference is sampled at)."""
@@ -217,22 +235,24 @@ class Daemon:
         for ax in self.axes:
             ax.prepare(tick, rx, t)
 
-    def _running(self, wake: Wake) -> list[can.Message]:
+    def _running(self, wake: Wake) -> None:
         rx, t = self._rx_total(), self._run_time_s(wake.tick)
-        frames: list[can.Message] = []
         for ax in self.axes:
-            f, prepared = ax.track(wake.tick, rx, t)
-            frames += f
+            try:
+                f, prepared = ax.track(wake.tick, rx, t)
+            except (CommandRejected, ValueError) as exc:
+                exc.axis = ax           # type: ignore[union-attr] # the refused axis, for the fault
+                raise
+            ax.tx += f
             self.result.prepared_ticks += prepared
         self._checks = wake.tick
-        return frames
 
     def _running_checks(self, wake: Wake) -> None:
         """After the commands are out: what this RUNNING tick's result means for the next
         one (statistics, faults, the run's end). Nothing here changes this tick's commands."""
         for ax in self.axes:
             for reason in ax.tracking_faults():
-                self._fault(reason if len(self.axes) == 1 else f"{ax.name}: {reason}")
+                self._fault(reason, ax)
         hist = self._missed_hist
         if not hist or wake.tick - hist[-1][0] >= MISSED_BLOCK:
             hist.append((wake.tick, self.ticker.missed))
@@ -248,12 +268,13 @@ class Daemon:
                                 f"{self.cfg.loop.rate_hz:g} Hz")
         if self.duration is not None and self._run_time_s(wake.tick) >= self.duration:
             self.request_stop("duration elapsed")
-        if self.axis.reference_ended(self._run_time_s(wake.tick)):
+        t = self._run_time_s(wake.tick)
+        ends = [ax.reference_ended(t) for ax in self.axes if ax.reference_ends()]
+        if ends and all(ends):      # an axis whose file ended holds its last point meanwhile
             self.request_stop("reference ended (the file's last point held reference.hold_s)")
 
-    def _stopping(self, wake: Wake) -> list[can.Message]:
+    def _stopping(self, wake: Wake) -> None:
         n = wake.tick - self.phase_started
-        frames: list[can.Message] = []
         commanded = any(ax.commanded for ax in self.axes)
         for ax in self.axes:
             ax.command = ax.hold
@@ -262,8 +283,8 @@ class Daemon:
             if commanded:               # hold the last commanded position for one tick
                 for ax in self.axes:
                     if ax.commanded:
-                        frames += ax.out.command_frames(ax.hold)
-                return frames
+                        ax.tx += ax.out.command_frames(ax.hold)
+                return
         # No deadline to protect now: take everything there is (a flood must not hide the
         # drives' confirmation), within half a period.
         budget = self.clock() + self.period_ns // 2
@@ -277,9 +298,9 @@ class Daemon:
         first = self._stop_first is None
         due = first or (not idle and wake.tick >= self._stop_next)
         for ax in self.axes:
-            frames += ax.motor.poll_frames()
+            ax.tx += ax.motor.poll_frames()
             if due and (first or not ax.motor.is_idle()):
-                frames += ax.motor.disable_frames()
+                ax.tx += ax.motor.disable_frames()
         if due:
             if first:
                 self._stop_first = wake.tick
@@ -292,7 +313,6 @@ class Daemon:
                                       waited_s=round(self._elapsed_s(wake), 3),
                                       note="the drive did not confirm it stopped: it may still hold a position")
             self.phase = Phase.DONE
-        return frames
 
     # --- the tick ---------------------------------------------------------------------------
     def _tick(self, wake: Wake) -> None:
@@ -317,53 +337,55 @@ class Daemon:
             self._enter(Phase.STOPPING, wake)
         self._checks = -1
         try:
-            frames = self._handlers[self.phase](wake)
+            self._handlers[self.phase](wake)
         except (CommandRejected, ValueError) as exc:
             # The last guard (or a codec) refused a command: nothing is sent for the drives
             # this tick; each holds the last command that did go out, and we stop.
-            self._fault(f"command refused: {exc}")
+            self._fault(f"command refused: {exc}", getattr(exc, "axis", None))
             for ax in axes:
                 if ax.out.last is not None:
                     ax.hold = ax.out.last
                 ax.command, ax.flags = ax.hold, 0
-            frames = []
-        joint_frames = self._joint_out
+            self.buses.clear()
         for ax in axes:
-            joint_frames += ax.encoder.poll_frames()
-        self._joint_out = []
+            ax.jtx += ax.encoder.poll_frames()
         # The record carries the phase that produced this tick's command (ENABLING → RUNNING
         # switches inside the tick); DONE only ever follows a STOPPING tick.
         phase = self.phase if self.phase != Phase.DONE else Phase.STOPPING
-        self.buses.send(frames, joint_frames)
+        self.buses.send()
         step_ns = self.clock() - woke
         if self._checks == wake.tick:
             self._running_checks(wake)
         fault = self.result.fault is not None
         writer = self.writer
-        for ax in axes:
+        for i, ax in enumerate(axes):
             rec = ax.record(wake.tick, wake.deadline_ns, wake.late_ns, step_ns, int(phase), fault)
             self.latest = rec
-            if writer is not None:
-                writer.write(rec)
+            out = ax.log
+            if out is not None:
+                out.write(rec)
                 tension = ax.tension_record(wake.tick, wake.deadline_ns)
                 if tension is not None:
-                    writer.write(tension)
+                    out.write(tension)
                 preview = ax.preview_record(wake.tick, wake.deadline_ns)
                 if preview is not None:
-                    writer.write(preview)
+                    out.write(preview)
             for sink in self.sinks:
-                sink.write(rec)
+                if i == 0:
+                    sink.write(rec)
+                else:
+                    sink.write_axis(i, rec)
             if ax.source_event is not None:
                 if writer is not None:
-                    writer.write(schema.EventRecord(wake.tick, wake.deadline_ns, STREAM_START, None, None,
-                                                    ax.source_event))
+                    detail = {**ax.source_event, "axis": ax.name} if self.cfg.multi else ax.source_event
+                    writer.write(schema.EventRecord(wake.tick, wake.deadline_ns, STREAM_START, None, None, detail))
                 ax.source_event = None
             if ax.pending:
                 ax.take_setpoints(wake.tick, wake.deadline_ns)
             if ax.setpoint_log:
-                if writer is not None:
+                if out is not None:
                     for sp in ax.setpoint_log:
-                        writer.write(sp)
+                        out.write(sp)
                 ax.setpoint_log.clear()
         if writer is not None and writer.error is not None and not self._log_failed:
             self._on_log_error(writer.error)
@@ -404,11 +426,20 @@ class Daemon:
                 and all(ax.motor_stale < ax.stale_limit and ax.joint_stale < ax.stale_limit for ax in self.axes))
 
     def run(self) -> RunResult:
-        if self.log_path is not None:
+        if self.log_path is not None and not self.cfg.multi:      # TEMP until the per-axis writer lands
             self.writer = open_writer(self.cfg, self.log_path, log_metadata(self.cfg, self.axis.controller),
                                       self.retention_glob, tension=self.axis.tension is not None,
-                                      setpoints=True,    # a change may make it a stream
-                                      preview=self.axis.logs_preview)
+                                      setpoints=True, preview=self.axis.logs_preview)
+            self.axis.log = self.writer
+        elif self.log_path is not None:
+            channels = [schema.AxisChannels(ax.name, tension=ax.tension is not None,
+                                            setpoints=True,    # a change may make it a stream
+                                            preview=ax.logs_preview) for ax in self.axes]
+            self.writer = open_writer(self.cfg, self.log_path, log_metadata(self.cfg, self.axis.controller),
+                                      self.retention_glob, axes=channels, multi=self.cfg.multi,
+                                      axis_metadata=[log_metadata(ax.cfg, ax.controller) for ax in self.axes])
+            for i, ax in enumerate(self.axes):
+                ax.log = self.writer.axis(i)
         lp = self.cfg.loop
         if self.realtime:
             rt = setup_realtime(lp.priority, lp.cpus, lp.lock_memory, lp.gc_freeze)
@@ -437,7 +468,7 @@ class Daemon:
         return self.result
 
     def _emergency_stop(self) -> None:
-        self.result.drive_idle = emergency_stop(self.axes, self.ios, self.bus, self.cfg.safety.stop_timeout,
+        self.result.drive_idle = emergency_stop(self.axes, self.ios, self.cfg.safety.stop_timeout,
                                                 self.ticker.next_tick, self.period_ns, self.clock, self.sleep,
                                                 self.log)
 

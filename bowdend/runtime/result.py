@@ -32,6 +32,7 @@ class RunResult:
     estimates: Backlash | None = None
     log_path: str | None = None
     fault: str | None = None
+    fault_axis: str | None = None   # the axis whose fault stopped the run (several axes)
     stop_reason: str = ""
     drive_idle: bool = False
     malformed: dict[str, int] = field(default_factory=dict)

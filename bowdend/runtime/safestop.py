@@ -6,12 +6,11 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-import can
 
 STOP_REPEAT_S = 0.02           # the safe stop repeats the drive's stop request this often
 
 
-def emergency_stop(axes: list[Any], ios: list[Any], bus: can.BusABC, timeout_s: float, tick: int, period_ns: int,
+def emergency_stop(axes: list[Any], ios: list[Any], timeout_s: float, tick: int, period_ns: int,
                    clock: Callable[[], int], sleep: Callable[[float], None], log: Any) -> bool:
     """True once every drive confirmed it is idle."""
     end = clock() + round(timeout_s * 1e9)
@@ -32,7 +31,7 @@ def emergency_stop(axes: list[Any], ios: list[Any], bus: can.BusABC, timeout_s: 
                     if first and ax.commanded and ax.out.last is not None:
                         frames += ax.motor.command_frames(ax.out.last)
                     for f in frames + ax.motor.disable_frames():
-                        bus.send(f, timeout=0)
+                        ax.motor_bus.send(f, timeout=0)
                 first = False
                 next_send = now + round(STOP_REPEAT_S * 1e9)
         except Exception as exc:  # noqa: BLE001 - we are already failing; report both, keep trying
