@@ -15,6 +15,7 @@ import sys
 import threading
 
 from bowdend import __version__, events
+from bowdend.config import Config
 from bowdend.runtime import build
 from bowdend.commands import install_signals, live_sinks, load_config, print_summary, resolve_log_path
 from bowdend.errors import EXIT_FAULT, EXIT_OK, EXIT_USAGE, BowdendError, ConfigError, UsageError
@@ -83,33 +84,49 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     cfg = load_config(args)
-    bus = build.open_bus(cfg)
-    joint_bus = build.open_joint_bus(cfg)
+    from bowdend.runtime.runner import sim_rigs
     stop = threading.Event()
     install_signals(lambda reason: stop.set())
     log = events.get()
+    opened: list = []
     try:
-        rig = build.sim_rig(cfg, bus, joint_bus)
-        log.info("sim_start", can=cfg.can, motor_node=cfg.motor.node_id, joint_node=cfg.joint.node_id)
+        rig = sim_rigs(cfg, opened)      # every axis's plant and nodes, on its buses
+        for ax in cfg.axes:
+            log.info("sim_start", can=ax.cfg.can, motor_node=ax.cfg.motor.node_id, joint_node=ax.cfg.joint.node_id,
+                     **({"axis": ax.name} if cfg.multi else {}))
         if args.duration:
             timer = threading.Timer(args.duration, stop.set)
             timer.daemon = True             # a signal before --duration ends the process now
             timer.start()
         rig.serve(stop)
-        wd = getattr(rig.motor, "watchdog", None)
-        log.info("sim_stop", syncs=rig.syncs, commands=getattr(rig.motor, "commands", None),
+        motor = rig.motor if hasattr(rig, "motor") else rig.rigs[0].motor
+        wd = getattr(motor, "watchdog", None)
+        log.info("sim_stop", syncs=rig.syncs, commands=getattr(motor, "commands", None),
                  watchdog_trips=getattr(wd, "trips", None), watchdog_tripped_by=getattr(wd, "tripped_by", None),
                  malformed=rig.malformed, rejected=rig.rejected, receive_errors=rig.receive_errors,
                  send_errors=rig.send_errors, last_error=rig.last_error)
     finally:
-        bus.shutdown()
-        if joint_bus is not None:
-            joint_bus.shutdown()
+        for bus in opened:
+            bus.shutdown()
     return EXIT_OK
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
     cfg = load_config(args)
+    from bowdend.runtime import bustopo
+    specs = bustopo.check(cfg)      # what `run` refuses before any CAN traffic, refused here too
+    lines = [_axis_line(ax.cfg) for ax in cfg.axes]
+    if not cfg.multi:
+        print(f"{cfg.source}: ok ({lines[0]})")
+        return EXIT_OK
+    print(f"{cfg.source}: ok ({len(cfg.axes)} axes on {len(specs)} bus{'es' if len(specs) > 1 else ''}, "
+          f"{cfg.loop.rate_hz:g} Hz, sim {'on' if cfg.sim.enabled else 'off'})")
+    for ax, line in zip(cfg.axes, lines):
+        print(f"  {ax.name}: {line}")
+    return EXIT_OK
+
+
+def _axis_line(cfg: Config) -> str:
     ref = cfg.reference.kind
     if ref == "file":           # the file read and checked as `run` will (exit 2 naming the line)
         from bowdend.runtime import trajfile
@@ -117,10 +134,9 @@ def cmd_check_config(args: argparse.Namespace) -> int:
         ref = f"file {cfg.reference.path}: {traj.duration:.3f} s, peak {traj.peak_velocity():.3g} rad/s"
     elif ref == "stream":
         ref = f"stream on {cfg.reference.host}:{cfg.reference.port}"
-    print(f"{cfg.source}: ok (motor {cfg.motor.protocol} node {cfg.motor.node_id}, joint {cfg.joint.protocol} "
-          f"node {cfg.joint.node_id}, {cfg.loop.rate_hz:g} Hz, mode {cfg.controller.mode}, "
-          f"sim {'on' if cfg.sim.enabled else 'off'}, reference {ref})")
-    return EXIT_OK
+    return (f"motor {cfg.motor.protocol} node {cfg.motor.node_id}, joint {cfg.joint.protocol} "
+            f"node {cfg.joint.node_id}, {cfg.loop.rate_hz:g} Hz, mode {cfg.controller.mode}, "
+            f"sim {'on' if cfg.sim.enabled else 'off'}, reference {ref}")
 
 
 COMMANDS = {"run": cmd_run, "sim": cmd_sim, "check-config": cmd_check_config}

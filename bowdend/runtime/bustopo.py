@@ -92,7 +92,7 @@ def check(cfg: Config) -> list[BusSpec]:
         owner: dict[int, str] = {}
         for axis, role, adapter in s.devices:
             who = f"axis {axis} {role}" if cfg.multi else role
-            for i in adapter.rx_ids:
+            for i in sorted(adapter.rx_ids):
                 other = owner.setdefault(i, who)
                 if other != who:
                     raise ConfigError(cfg.source, s.where, f"{other} and {who} both answer on CAN id 0x{i:X} of "

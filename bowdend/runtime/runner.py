@@ -15,6 +15,7 @@ import can
 
 from bowdend.config import Config
 from bowdend.runtime import build, bustopo
+from bowdend.drivers.sim.rigset import RigSet
 from bowdend.runtime.daemon import Daemon, RunResult
 
 
@@ -29,27 +30,24 @@ def open_buses(cfg: Config, specs: list[bustopo.BusSpec], opened: list[can.BusAB
     return out
 
 
-def sim_rigs(cfg: Config, opened: list[can.BusABC]) -> list[Any]:
-    """One simulated rig per axis (its own plant, its nodes on the axis's buses), each on bus
-    connections of its own."""
+def sim_rigs(cfg: Config, opened: list[can.BusABC]) -> Any:
+    """The simulated rig: one plant and its nodes per axis (a SimRig each), all on one
+    connection per bus of their own (a RigSet when there are several)."""
+    conns: dict[str, can.BusABC] = {}
+
+    def conn(args: dict) -> can.BusABC:
+        key = bustopo.bus_key(args)
+        if key not in conns:
+            conns[key] = build.open_bus(cfg, args)
+            opened.append(conns[key])
+        return conns[key]
+
     rigs = []
     for ax in cfg.axes:
         c = ax.cfg
-        motor_bus = build.open_bus(cfg, bustopo.motor_args(c))
-        opened.append(motor_bus)
-        joint_bus = None
-        if bustopo.bus_key(bustopo.joint_args(c)) != bustopo.bus_key(bustopo.motor_args(c)):
-            joint_bus = build.open_bus(cfg, bustopo.joint_args(c))
-            opened.append(joint_bus)
-        rigs.append(build.sim_rig(c, motor_bus, joint_bus))
-    return rigs
-
-
-def _poll_all(polls: list[Callable[[], Any]]) -> Callable[[], None]:
-    def poll() -> None:
-        for p in polls:
-            p()
-    return poll
+        motor_bus, joint_bus = conn(bustopo.motor_args(c)), conn(bustopo.joint_args(c))
+        rigs.append(build.sim_rig(c, motor_bus, None if joint_bus is motor_bus else joint_bus))
+    return rigs[0] if len(rigs) == 1 else RigSet(rigs)
 
 
 def run(cfg: Config, *, duration: float | None = None, log_path: str | Path | None = None,
@@ -57,26 +55,23 @@ def run(cfg: Config, *, duration: float | None = None, log_path: str | Path | No
         sinks: list | None = None) -> RunResult:
     specs = bustopo.check(cfg)      # a ConfigError here comes before any CAN traffic
     opened: list[can.BusABC] = []
-    rigs: list[Any] = []
+    rig: Any = None
     try:
         buses = open_buses(cfg, specs, opened)
         if cfg.sim.enabled:
-            rigs = sim_rigs(cfg, opened)
-            for rig in rigs:
-                if cfg.sim.schedule == "inline":
-                    rig.boot()
-                else:
-                    rig.start()
-        after_tick = None
-        if rigs and cfg.sim.schedule == "inline":
-            after_tick = rigs[0].poll if len(rigs) == 1 else _poll_all([rig.poll for rig in rigs])
+            rig = sim_rigs(cfg, opened)
+            if cfg.sim.schedule == "inline":
+                rig.boot()
+            else:
+                rig.start()
+        inline = rig is not None and cfg.sim.schedule == "inline"
         daemon = Daemon(cfg, opened[0], buses=buses, duration=duration, log_path=log_path,
-                        retention_glob=retention_glob, sinks=sinks, after_tick=after_tick)
+                        retention_glob=retention_glob, sinks=sinks, after_tick=rig.poll if inline else None)
         if attach is not None:
             attach(daemon)
         return daemon.run()
     finally:
-        for rig in rigs:
+        if rig is not None:
             rig.stop()
         for bus in opened:
             bus.shutdown()

@@ -83,8 +83,10 @@ class SimRig:
                 self.rejected += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"[:200]
                 return
-        self._send(self.bus, motor)
-        self._send(self.joint_bus, joint)
+        if motor:
+            self._send(self.bus, motor)
+        if joint:
+            self._send(self.joint_bus, joint)
 
     def _send(self, bus: can.BusABC, frames: Iterable[can.Message]) -> None:
         for frame in frames:
