@@ -185,12 +185,6 @@ def bitrate(cfg: Config) -> int:
     return int(b) if isinstance(b, (int, float)) and b > 0 else cfg.safety.bus_bitrate
 
 
-def check_bus_load(cfg: Config) -> None:
-    """Every bus of every axis fits its bitrate and no two devices share an id (bowdend.runtime.bustopo)."""
-    from bowdend.runtime import bustopo
-    bustopo.check(cfg)
-
-
 SIM_HINT = "`bowdend run` without -c runs the simulated rig"
 # errno of "this interface is not there": no such device (socketcan bind), no CAN in the
 # kernel at all (socket(PF_CAN) in a container), no such serial port.

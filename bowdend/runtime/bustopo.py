@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bowdend.config import Config
-from bowdend.errors import ConfigError
+from bowdend.errors import BowdendError, ConfigError
 from bowdend.runtime import build
 
 SIMULATED_INTERFACES = build.SIMULATED_INTERFACES
@@ -60,13 +60,24 @@ def plan(cfg: Config) -> list[BusSpec]:
         c = ax.cfg
         pre = f"axes[{i}]." if cfg.multi else ""
         m = spec(motor_args(c), f"{pre}can" if bus_key(c.can) != bus_key(cfg.can) else "can")
-        m.devices.append((ax.name, "motor", build.motor(c)))
-        t = build.tension(c)
+        m.devices.append((ax.name, "motor", _adapter(build.motor, c, f"{pre}motor")))
+        t = _adapter(build.tension, c, f"{pre}tension")
         if t is not None:
             m.devices.append((ax.name, "tension", t))
         j = spec(joint_args(c), f"{pre}joint.can" if c.joint.can else m.where)
-        j.devices.append((ax.name, "joint", build.encoder(c)))
+        j.devices.append((ax.name, "joint", _adapter(build.encoder, c, f"{pre}joint")))
     return [s for s in specs.values() if s.devices]
+
+
+def _adapter(make: Any, cfg: Config, key: str) -> Any:
+    """An axis's adapter, as the loop will build it; what its constructor refuses (a setting
+    that contradicts another) is the operator's to fix: exit 2 naming the section."""
+    try:
+        return make(cfg)
+    except ConfigError:
+        raise
+    except (BowdendError, ValueError) as exc:
+        raise ConfigError(cfg.source, key, str(exc)) from None
 
 
 def load(spec: BusSpec, cfg: Config) -> tuple[float, int]:

@@ -147,6 +147,49 @@ def slope(rows: list[dict], key: str) -> float:
     return float(np.polyfit(x, y, 1)[0]) if len(set(x)) > 1 else float("nan")
 
 
+def run(quick: bool = False, seconds: float = 8.0, runs: int = 3, log_on: bool = True, buses: int = 1,
+        log=print) -> dict:
+    common.quiet_events()
+    seconds, runs = (3.0, 1) if quick else (seconds, runs)
+    raw: dict[str, dict[int, list[dict]]] = {"null": {n: [] for n in COUNTS}, "sim": {n: [] for n in COUNTS}}
+    for k in range(runs):
+        for n in COUNTS:                 # interleaved: 1, 2, 4, 8, 1, 2, ...
+            log(f"  run {k + 1}/{runs}: {n} axes")
+            raw["null"][n].append(run_null(n, seconds, log_on))
+            raw["sim"][n].append(run_sim(n, seconds, log_on, buses))
+    table: dict[str, list[dict]] = {}
+    for kind, by_n in raw.items():
+        table[kind] = [{"axes": n, "p50_us": common.med(r["p50_us"] for r in rs),
+                        "p99_us": common.med(r["p99_us"] for r in rs),
+                        "missed": common.med(r["missed"] for r in rs),
+                        "faults": [r["fault"] for r in rs if r["fault"]], "loadavg": rs[0]["loadavg"]}
+                       for n, rs in by_n.items()]
+    return {"header": common.header(), "seconds": seconds, "runs": runs, "log": log_on, "buses": buses,
+            "table": table, "raw": raw, "bus_load": bus_loads(),
+            "per_axis_us": {k: slope(v, "p50_us") for k, v in table.items()},
+            "per_axis_p99_us": {k: slope(v, "p99_us") for k, v in table.items()}}
+
+
+def rows(res: dict) -> list[dict]:
+    out = []
+    for kind, table in res["table"].items():
+        what = "loop alone (canned replies)" if kind == "null" else "simulated rig (RigSet inline)"
+        for r in table:
+            out.append({"bench": "axes", "what": f"{r['axes']} axes, {what}, 1 kHz, log {'on' if res['log'] else 'off'}: "
+                        "step_ns p50/p99, missed", "value": f"{r['p50_us']:.1f}/{r['p99_us']:.1f} us, "
+                        f"{r['missed']:.0f} missed, {len(r['faults'])} faults", "loadavg": r["loadavg"]})
+    for b in res["bus_load"]:
+        out.append({"bench": "axes", "what": f"bus load, {b['axes']} axes on {b['buses']} bus(es), {b['bus']}",
+                    "value": f"{b['frames_per_s']} frames/s, {b['share']:.1%} of 1 Mbit/s", "loadavg": ""})
+    return out
+
+
+def targets(res: dict) -> list[dict]:
+    t = res["per_axis_us"]["null"]
+    return [{"target": "each extra axis adds ≤ 8 µs p50 step_ns (loop alone, 1-8 axes, least-squares slope)",
+             "value": f"{t:.1f} µs (p99 slope {res['per_axis_p99_us']['null']:.1f} µs)", "holds": t <= 8.0}]
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -156,37 +199,23 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--buses", type=int, default=1)
     ap.add_argument("--json")
     a = ap.parse_args(argv)
-    common.quiet_events()
-    seconds, runs = (3.0, 1) if a.quick else (a.seconds, a.runs)
-    log = not a.no_log
-    raw: dict[str, dict[int, list[dict]]] = {"null": {n: [] for n in COUNTS}, "sim": {n: [] for n in COUNTS}}
-    for _ in range(runs):
-        for n in COUNTS:
-            raw["null"][n].append(run_null(n, seconds, log))
-            raw["sim"][n].append(run_sim(n, seconds, log, a.buses))
-    table: dict[str, list[dict]] = {}
-    for kind, by_n in raw.items():
-        table[kind] = [{"axes": n, "p50_us": common.med(r["p50_us"] for r in rs),
-                        "p99_us": common.med(r["p99_us"] for r in rs),
-                        "missed": common.med(r["missed"] for r in rs),
-                        "faults": [r["fault"] for r in rs if r["fault"]]} for n, rs in by_n.items()]
-    res = {"header": common.header(), "seconds": seconds, "runs": runs, "log": log, "buses": a.buses,
-           "table": table, "raw": raw, "bus_load": bus_loads(),
-           "per_axis_us": {k: slope(v, "p50_us") for k, v in table.items()},
-           "per_axis_p99_us": {k: slope(v, "p99_us") for k, v in table.items()}}
-    print(f"step_ns at 1 kHz, medians of {runs} run(s) of {seconds:g} s, log {'on' if log else 'off'}")
+    res = run(a.quick, a.seconds, a.runs, not a.no_log, a.buses)
+    print(f"step_ns at 1 kHz, medians of {res['runs']} run(s) of {res['seconds']:g} s, "
+          f"log {'on' if res['log'] else 'off'}")
     print("| bus | axes | p50 µs | p99 µs | missed | faults |\n|---|---|---|---|---|---|")
-    for kind, rows in table.items():
-        for r in rows:
+    for kind, table in res["table"].items():
+        for r in table:
             print(f"| {kind} | {r['axes']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['missed']:.0f} | "
                   f"{len(r['faults'])} |")
-    for kind in table:
-        print(f"per extra axis ({kind}): p50 {res['per_axis_us'][kind]:.1f} µs, p99 {res['per_axis_p99_us'][kind]:.1f} µs"
-              f"  (target p50 ≤ 8 µs: {'yes' if res['per_axis_us'][kind] <= 8 else 'NO'})")
+    for kind in res["table"]:
+        print(f"per extra axis ({kind}): p50 {res['per_axis_us'][kind]:.1f} µs, "
+              f"p99 {res['per_axis_p99_us'][kind]:.1f} µs")
     print("\n| axes | buses | bus | frames/s | load of 1 Mbit/s | fits max_bus_load |\n|---|---|---|---|---|---|")
     for b in res["bus_load"]:
         print(f"| {b['axes']} | {b['buses']} | {b['bus']} | {b['frames_per_s']} | {b['share']:.1%} | "
               f"{'yes' if b['fits'] else 'NO'} |")
+    for t in targets(res):
+        print(f"| {t['target']} | {t['value']} | {'yes' if t['holds'] else 'NO'} |")
     if a.json:
         import json
         from pathlib import Path

@@ -20,6 +20,8 @@ Benches (each also runs alone: ``python -m tests.bench.bench_<name> --help``):
                            --quick 6 s); rows from bowdend.analysis.compare.row like replay --compare
   plants    bench_plants   none vs adaptive with a new user's defaults on 16 simulated plants
                            (issue 18; 40 s runs, --quick 20 s); the acceptance as targets
+  axes      bench_axes     step_ns for 1, 2, 4, 8 cables in one loop (canned replies and the
+                           simulated rig), the cost per extra axis, bus load per configuration
 
 Every result carries ``os.getloadavg()`` at its start: the machine is shared. Timings
 are medians of ≥ 3 runs (1 with --quick). Nothing here asserts timing.
@@ -39,7 +41,7 @@ from pathlib import Path
 from tests.bench import common
 
 ORDER = ("busload", "timing", "timing_fifo", "tick", "floor", "logging", "profile", "memory", "rig_modes",
-         "plants")
+         "plants", "axes")
 
 
 def _log(msg: str) -> None:
@@ -47,8 +49,8 @@ def _log(msg: str) -> None:
 
 
 def run(quick: bool, only: tuple[str, ...]) -> dict:
-    from tests.bench import (bench_busload, bench_floor, bench_logging, bench_memory, bench_plants, bench_profile,
-                             bench_rig_modes, bench_tick, bench_timing)
+    from tests.bench import (bench_axes, bench_busload, bench_floor, bench_logging, bench_memory, bench_plants,
+                             bench_profile, bench_rig_modes, bench_tick, bench_timing)
     common.quiet_events()
     res: dict = {"header": common.header(), "quick": quick, "results": {}, "errors": {},
                  "rows": [], "targets": []}
@@ -87,6 +89,8 @@ def run(quick: bool, only: tuple[str, ...]) -> dict:
                 R[name] = bench_rig_modes.run(quick, log=_log)
             elif name == "plants":
                 R[name] = bench_plants.run(quick, log=_log)
+            elif name == "axes":
+                R[name] = bench_axes.run(quick, log=_log)
             R[name]["elapsed_s"] = time.monotonic() - t0
         except Exception:  # noqa: BLE001 - one broken bench must not lose the others
             res["errors"][name] = traceback.format_exc()
@@ -95,7 +99,7 @@ def run(quick: bool, only: tuple[str, ...]) -> dict:
     for name, mod in (("timing", bench_timing), ("timing_fifo", bench_timing), ("tick", bench_tick),
                       ("floor", bench_floor), ("logging", bench_logging),
                       ("memory", bench_memory), ("busload", bench_busload), ("rig_modes", bench_rig_modes),
-                      ("plants", bench_plants)):
+                      ("plants", bench_plants), ("axes", bench_axes)):
         if name not in R:
             continue
         try:

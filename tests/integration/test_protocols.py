@@ -369,7 +369,7 @@ def test_no_sync_combination_needs_the_daemon_to_send_one():
     try:
         d = Daemon(cfg, bus, duration=1.0)
         assert not (d.axis.motor.needs_sync or d.axis.encoder.needs_sync)
-        assert [f.arbitration_id for f in d.buses.joint_sync] == [cia301.encode_sync().arbitration_id]   # sim.enabled
+        assert [f.arbitration_id for f in d.buses.syncs[0]] == [cia301.encode_sync().arbitration_id]   # sim.enabled
         result = d.run()
     finally:
         rig.stop()

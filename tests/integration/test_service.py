@@ -406,8 +406,8 @@ def test_bus_fault_holds_faulted_then_reconnect_over_the_socket_once_the_bus_is_
     original = build.open_bus
     opened = [0]
 
-    def open_bus(cfg_, can_args=None):
-        bus = original(cfg_, can_args)
+    def open_bus(cfg_, can_args=None, **kw):
+        bus = original(cfg_, can_args, **kw)
         opened[0] += 1
         return FlakyBus(bus, switch) if opened[0] == 1 else bus     # the first of a session: the daemon's
     monkeypatch.setattr(build, "open_bus", open_bus)

@@ -125,18 +125,18 @@ def test_protocol_keys_are_checked_against_the_protocols_settings(tmp_path):
 
 
 def test_bus_load_is_computed_and_a_too_busy_config_refused(tmp_path):
-    from bowdend.runtime import build
+    from bowdend.runtime import build, bustopo
     cfg = config.load(None)
     share, fps = build.bus_load(cfg)
     # ODrive Set_Input_Pos (8) + estimates (8) + SYNC (0) + TPDO1 (4) per tick at 1 kHz:
     # (47+64+24) + (47+64+24) + (47+0+8) + (47+32+16) = 420 bits/tick -> 42 % of 1 Mbit/s
     assert fps == 4000 and share == pytest.approx(0.42)
-    build.check_bus_load(config.override(cfg, ["loop.rate_hz=5000"]))   # a virtual bus has no bitrate
+    bustopo.check(config.override(cfg, ["loop.rate_hz=5000"]))   # a virtual bus has no bitrate
     busy = config.override(cfg, ["can.interface=socketcan", "can.channel=can0", "loop.rate_hz=2000"])
     with pytest.raises(ConfigError) as e:
-        build.check_bus_load(busy)
+        bustopo.check(busy)
     assert e.value.key == "loop.rate_hz" and "84%" in str(e.value)
-    build.check_bus_load(config.override(busy, ["can.bitrate=5000000"]))   # CAN FD-class bitrate: fits
+    bustopo.check(config.override(busy, ["can.bitrate=5000000"]))   # CAN FD-class bitrate: fits
     assert cli.main(["run", "--set", "can.interface=socketcan", "--set", "loop.rate_hz=2000",
                      "--duration", "0.1", "--no-log"]) == 2
 

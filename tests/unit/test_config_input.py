@@ -137,7 +137,7 @@ def test_every_protocols_node_range_at_check_config(tmp_path, section, protocol)
     # the limits themselves are accepted as far as the node id goes
     for good in (lo, hi):
         code, _out, err = main("check-config", *base, "--set", f"{section}.node_id={good}")
-        assert "node_id" not in err, err
+        assert f"{section}.node_id" not in err, err
 
 
 def test_odrive_node_100_names_the_key_and_the_range():

@@ -14,7 +14,7 @@ import can
 import pytest
 
 from bowdend import config
-from bowdend.runtime import build
+from bowdend.runtime import build, bustopo
 from bowdend.drivers import base, cia301, cia402, mit, odrive, registry
 
 REPO = Path(__file__).resolve().parents[2]
@@ -126,4 +126,4 @@ def test_the_bus_load_check_runs_for_every_shipped_rig_config(rig):
     assert cfg.can.get("interface") == "socketcan"
     share, fps = build.bus_load(cfg)
     assert 0.0 < share < cfg.safety.max_bus_load and fps >= 2 * cfg.loop.rate_hz
-    build.check_bus_load(cfg)
+    bustopo.check(cfg)

@@ -27,7 +27,7 @@ ALLOWED = {
     "cli": {"stream", "service", "analysis", "commands", "runtime", "live", "log", "control", "base", "drivers"},
 }
 BASE = {"bowdend", "bowdend.errors", "bowdend.events", "bowdend.config", "bowdend.config_build", "bowdend.yamlsafe",
-        "bowdend.config_schema", "bowdend.config_checks",
+        "bowdend.config_schema", "bowdend.config_checks", "bowdend.config_axes",
         "bowdend.signals", "bowdend.child", "bowdend.configs", "bowdend.textfmt"}
 
 
