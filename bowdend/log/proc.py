@@ -16,11 +16,12 @@ child ignores SIGINT/SIGTERM (a terminal's Ctrl-C or systemd's stop reach the wh
 group): it stops at EOF, after the daemon's safe stop.
 
 Pipe, daemon → child: first one JSON line (the TickLogWriter arguments), then frames of
-a 1-byte tag + payload: ``T`` + a /bowdend/tick CDR payload, ``N`` + a /bowdend/tension
-payload, ``P`` + a /bowdend/preview payload, ``S`` + a /bowdend/setpoint_in payload, ``E`` +
-u32 length + that many bytes (an event: int64 t_ns + its JSON,
+a 1-byte tag + payload (tag = kind | axis << 3, :mod:`bowdend.log.ports`): 0 + a /bowdend/tick
+CDR payload, 1 + a /bowdend/tension payload, 4 + a /bowdend/preview payload, 2 + a
+/bowdend/setpoint_in payload (each with axis k's index in the upper 5 bits for axis k's channel
+of a log of several axes), 3 + u32 length + that many bytes (an event: int64 t_ns + its JSON,
 :func:`bowdend.log.events.pack_event`; the batch holding it is handed over at once),
-``D`` + u64 count of records the daemon dropped (sent before closing). A batch larger than
+7 + u64 count of records the daemon dropped (sent before closing). A batch larger than
 PIPE_BUF (one with a large event) may go in several writes: the rest of a partly written
 batch goes first next time.
 Child → daemon, JSON lines: ``{"started": path}`` or ``{"error": ...}`` first, then
@@ -42,23 +43,19 @@ import threading
 from typing import IO, Any
 
 from bowdend import child
-from bowdend.log import schema
+from bowdend.log.events import MAX_EVENT_BYTES
 from bowdend.log.jsonsafe import jsonable
-from bowdend.log.events import MAX_EVENT_BYTES, EventError, pack_event
-from bowdend.log.sink import EVENT, PREVIEW, SETPOINT, TENSION, TICK
+from bowdend.log.ports import DROPPED_TAG, EVENT_TAG, FRAME_KIND, FRAME_SIZE, ProcAxis
+from bowdend.log.sink import EVENT, axis_list
 from bowdend.log.writer import TickLogWriter, WriterStats
 
 BATCH = 16                       # records per pipe write: 16 x 130 B (tag + tick payload) < PIPE_BUF (4096)
 PIPE_SIZE = 1 << 20              # ask for a 1 MiB pipe where permitted: 256 slots of one batch (~4 s at 1 kHz)
 START_TIMEOUT_S = 20.0
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
-_TICK, _TENSION, _PREVIEW, _SETPOINT, _EVENT, _DROPPED = b"T", b"N", b"P", b"S", b"E", b"D"
+_EVENT, _DROPPED = EVENT_TAG, DROPPED_TAG     # the frame tags (bowdend.log.ports)
 _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
-# What packing a record raises for a field out of range or of the wrong type: counted, skipped.
-_UNPACKABLE = (struct.error, TypeError, ValueError, IndexError, OverflowError, AttributeError)
-_Tick, _Tension, _Setpoint, _Event = schema.TickRecord, schema.TensionRecord, schema.SetpointRecord, schema.EventRecord
-_Preview = schema.PreviewRecord
 
 
 class WriterError(OSError):
@@ -74,12 +71,22 @@ class ProcessLogWriter:
         self.path = os.fspath(path)
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
-        self.tension = bool(writer_kwargs.get("tension", False))
-        self.setpoints = bool(writer_kwargs.get("setpoints", False))
-        self.preview = bool(writer_kwargs.get("preview", False))
+        # The axes (issue #19): given, or the one axis of tension/setpoints/preview; the child gets
+        # them as JSON lists (axis_list reads those back).
+        multi = bool(writer_kwargs.pop("multi", False))
+        axis_meta = writer_kwargs.pop("axis_metadata", None)
+        axes = axis_list(writer_kwargs.pop("axes", None), multi, axis_meta,
+                         tension=writer_kwargs.pop("tension", False), setpoints=writer_kwargs.pop("setpoints", False),
+                         preview=writer_kwargs.pop("preview", False))
+        self.axes = axes
+        self.tension, self.setpoints, self.preview = axes[0][1:]
         self.max_queue = max_queue
+        self.batch = BATCH
+        self._ports = [ProcAxis(self, k, a) for k, a in enumerate(axes)]
+        self.write = self._ports[0].write    # type: ignore[method-assign]
         # sched: the child's scheduling (log.writer_sched, bowdend.child.lower_priority)
-        self._args = {"path": self.path, "metadata": metadata, "max_queue": max_queue, "sched": sched, **writer_kwargs}
+        self._args = {"path": self.path, "metadata": metadata, "max_queue": max_queue, "sched": sched,
+                      "axes": [list(a) for a in axes], "multi": multi, "axis_metadata": axis_meta, **writer_kwargs}
         self._proc: subprocess.Popen | None = None
         self._fd: int | None = None
         self._pending = bytearray()
@@ -141,39 +148,16 @@ class ProcessLogWriter:
         return self._rejected_here + (st["rejected"] if st else 0)
 
     def write(self, rec: Any) -> None:
-        """Pack one record; at the first record of a new tick (another t_ns) the batch goes to the
-        pipe once it holds BATCH records or an event: a pipe write holds whole ticks, so the child
-        never starts a new part in the middle of one. Never blocks, never raises: a record that
-        cannot be packed is counted as rejected."""
-        if self._fd is None:
-            self._dropped_here += 1
-            return
-        cls = rec.__class__
-        t_ns = rec[1] if isinstance(rec, tuple) and len(rec) > 1 else None
-        if self._n_pending and t_ns != self._pending_t and (self._n_pending >= BATCH or self._urgent):
-            self._flush()
-        self._pending_t = t_ns
-        try:
-            if cls is _Tick:
-                data = _TICK + schema.encode(rec)
-            elif cls is _Setpoint and self.setpoints:
-                data = _SETPOINT + schema.encode_setpoint(rec)
-            elif cls is _Event:
-                body = pack_event(rec)
-                data = _EVENT + _U32.pack(len(body)) + body
-            elif cls is _Preview and self.preview:
-                data = _PREVIEW + schema.encode_preview(rec)
-            elif cls is _Tension and self.tension:
-                data = _TENSION + schema.encode_tension(rec)
-            else:
-                raise TypeError(f"no channel for a {cls.__name__} in this log")
-        except (EventError, *_UNPACKABLE):
-            self._rejected_here += 1
-            return
-        self._pending += data
-        self._n_pending += 1
-        if cls is _Event:
-            self._urgent = True        # on its way at the next tick's first record
+        """Pack one record of axis 0 (:meth:`ProcAxis.write`; the instance's ``write`` is that
+        axis's bound method itself, so a one-axis log's record costs what it did before axes)."""
+        self._ports[0].write(rec)
+
+    def axis(self, i: int) -> ProcAxis:
+        """The writer of axis ``i``'s records (``write`` as this one's: O(1), never blocks, never
+        raises). IndexError for an axis the log does not have."""
+        if not 0 <= i < len(self._ports):
+            raise IndexError(f"axis {i}: the log has {len(self._ports)} axes")
+        return self._ports[i]
 
     def _flush(self) -> None:
         self._urgent = False
@@ -293,9 +277,7 @@ def _child(stdin: IO[bytes], out: IO[str]) -> int:
         return 2
     _say(out, started=w.path)
     paths, reported_error = 1, False
-    sizes = {_TICK: schema.PAYLOAD_SIZE, _TENSION: schema.TENSION_PAYLOAD_SIZE, _PREVIEW: schema.PREVIEW_PAYLOAD_SIZE,
-             _SETPOINT: schema.SETPOINT_PAYLOAD_SIZE, _EVENT: _U32.size, _DROPPED: _U64.size}
-    kinds = {_TICK: TICK, _TENSION: TENSION, _PREVIEW: PREVIEW, _SETPOINT: SETPOINT}
+    sizes, kinds = FRAME_SIZE, FRAME_KIND          # tag -> body size, tag -> kind (of its axis)
     read, put = stdin.read, w.write_encoded
     while True:
         tag = read(1)

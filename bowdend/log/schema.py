@@ -40,6 +40,8 @@ __all__ = [
     "encode",
     "decode",
     "parse_schema_fields",
+    "axis_topic",
+    "AxisChannels",
 ]
 
 TOPIC = "/bowdend/tick"
@@ -231,6 +233,29 @@ def parse_schema_fields(text: str) -> tuple[tuple[str, str], ...]:
             continue
         out.append((parts[1], parts[0]))
     return tuple(out)
+
+
+# --- several axes (issue #19) ------------------------------------------------------------------
+# A one-axis log (every log before #19, and the one-axis config shorthand) keeps the topics above;
+# a log of an ``axes:`` config has each per-axis channel once per axis, the axis name inserted
+# before the last path segment, with the same schema. /bowdend/event stays one channel.
+
+def axis_topic(topic: str, name: str, multi: bool) -> str:
+    """The topic of channel ``topic`` for axis ``name``: ``topic`` itself in a one-axis log,
+    else ``/bowdend/<name>/<last segment>`` ("/bowdend/tick", "hip", True -> "/bowdend/hip/tick")."""
+    if not multi:
+        return topic
+    head, _, tail = topic.rpartition("/")
+    return f"{head}/{name}/{tail}"
+
+
+class AxisChannels(NamedTuple):
+    """The channels one axis logs besides its tick channel (which every axis has)."""
+
+    name: str
+    tension: bool = False
+    setpoints: bool = False
+    preview: bool = False
 
 
 def _fixed_layout(fields: tuple[tuple[str, str], ...]) -> tuple[np.dtype, struct.Struct]:

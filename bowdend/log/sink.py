@@ -8,9 +8,10 @@ of the log at any loop rate (``log.max_loss_s``).
 
 from __future__ import annotations
 
+import json
 import struct
 import time
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 from mcap.data_stream import RecordBuilder
 from mcap.records import Channel, Schema
@@ -29,6 +30,8 @@ _COMPRESSION = {
 
 #: Kinds of an encoded payload given to :meth:`McapSink.write_encoded`.
 TICK, TENSION, SETPOINT, EVENT, PREVIEW = 0, 1, 2, 3, 4
+#: The kind of a payload of axis k > 0 is ``kind | k << AXIS_SHIFT`` (events: one channel, EVENT).
+AXIS_SHIFT = 3
 _T_NS = struct.Struct("<q")
 
 # What an encoder raises for a record it cannot encode (out of range, wrong type): counted, skipped.
@@ -36,6 +39,10 @@ _UNENCODABLE = (struct.error, TypeError, ValueError, IndexError, OverflowError)
 
 CLOCK_METADATA_NAME = "bowdend/clock"
 METADATA_NAME = "bowdend"
+#: The per-axis metadata record of a log of several axes: ``bowdend/axis/<name>``.
+AXIS_METADATA_PREFIX = "bowdend/axis/"
+#: The name of the one axis of a one-axis log.
+DEFAULT_AXIS = "axis0"
 
 
 def _check_metadata(metadata: Mapping[str, str]) -> dict[str, str]:
@@ -95,6 +102,9 @@ class McapSink:
         setpoints: bool = False,
         events: bool = True,
         preview: bool = False,
+        axes: Sequence[Any] | None = None,
+        multi: bool = False,
+        axis_metadata: Mapping[str, Mapping[str, str]] | None = None,
     ) -> None:
         self.stream = stream
         self.encode = encode
@@ -102,6 +112,9 @@ class McapSink:
         self.written = 0
         self.rejected = 0
         self.first_reject: BaseException | None = None
+        axes = axis_list(axes, multi, axis_metadata, tension=tension, setpoints=setpoints, preview=preview)
+        if multi:   # the names, in order, are what every reader of the log starts from
+            metadata = {**metadata, "axes": json.dumps([a.name for a in axes])}
         # Every index (MessageIndex records too): Foxglove's McapIndexedReader refuses a chunk
         # index without message indexes ("Encountered a chunk index without message indexes
         # and non-zero start and end times") and reads no message. 16 B/tick on disk.
@@ -109,39 +122,61 @@ class McapSink:
         w.start(profile="", library=f"bowdend/{__version__}")
         w.add_metadata(METADATA_NAME, metadata)
         w.add_metadata(CLOCK_METADATA_NAME, clock_metadata)
-        sid = w.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
-        self.channel = w.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid)
-        defs = [Schema(id=sid, name=schema_name, encoding=schema_encoding, data=schema_data),
-                Channel(id=self.channel, topic=topic, message_encoding=message_encoding, schema_id=sid,
-                        metadata={})]
-        # Records of another class than the tick's go to their own channel: {class: (channel, encode)},
-        # and so do encoded payloads of another kind: {kind: channel}.
-        self.extra: dict[type, tuple[int, Any]] = {}
+        for a in axes:
+            if axis_metadata and a.name in axis_metadata:
+                w.add_metadata(AXIS_METADATA_PREFIX + a.name, _check_metadata(axis_metadata[a.name]))
+        defs: list[Any] = []
+        sids: dict[str, int] = {}
+
+        def channel(topic_: str, sname: str, senc: str, sdata: bytes, menc: str) -> int:
+            """Register the channel (its schema once per file) and keep both for the head."""
+            if sname not in sids:
+                sids[sname] = sid = w.register_schema(name=sname, encoding=senc, data=sdata)
+                defs.append(Schema(id=sid, name=sname, encoding=senc, data=sdata))
+            cid = w.register_channel(topic=topic_, message_encoding=menc, schema_id=sids[sname])
+            defs.append(Channel(id=cid, topic=topic_, message_encoding=menc, schema_id=sids[sname], metadata={}))
+            return cid
+
+        # Records of another class than axis 0's tick go to their own channel: per axis
+        # {class: (channel, encode)} (axis 0's is ``extra``), and so do encoded payloads of another
+        # kind: {kind | axis << AXIS_SHIFT: channel}. In a one-axis log the channels are registered
+        # in the order of every log before several axes: tick, tension, preview, setpoint_in, event.
+        self.routes: list[dict[type, tuple[int, Any]]] = []
         self.extra_channels: dict[int, int] = {}
         self.extra_written = 0      # messages of the other channels, all files of this sink
         self.extra_here = 0
         self._seq: dict[int, int] = {}
-        wanted = [(tension, TENSION, schema.TensionRecord, schema.encode_tension, schema.TENSION_TOPIC,
-                   schema.TENSION_SCHEMA_NAME, schema.SCHEMA_ENCODING, schema.TENSION_SCHEMA_TEXT.encode(),
-                   schema.MESSAGE_ENCODING),
-                  (preview, PREVIEW, schema.PreviewRecord, schema.encode_preview, schema.PREVIEW_TOPIC,
-                   schema.PREVIEW_SCHEMA_NAME, schema.SCHEMA_ENCODING, schema.PREVIEW_SCHEMA_TEXT.encode(),
-                   schema.MESSAGE_ENCODING),
-                  (setpoints, SETPOINT, schema.SetpointRecord, schema.encode_setpoint, schema.SETPOINT_TOPIC,
-                   schema.SETPOINT_SCHEMA_NAME, schema.SCHEMA_ENCODING, schema.SETPOINT_SCHEMA_TEXT.encode(),
-                   schema.MESSAGE_ENCODING),
-                  (events, EVENT, schema.EventRecord, encode_event, schema.EVENT_TOPIC, schema.EVENT_SCHEMA_NAME,
-                   schema.EVENT_SCHEMA_ENCODING, EVENT_SCHEMA_DATA, schema.EVENT_MESSAGE_ENCODING)]
-        for on, kind, cls, enc, topic_, sname, senc, sdata, menc in wanted:
-            if not on:
-                continue
-            xsid = w.register_schema(name=sname, encoding=senc, data=sdata)
-            xch = w.register_channel(topic=topic_, message_encoding=menc, schema_id=xsid)
-            defs += [Schema(id=xsid, name=sname, encoding=senc, data=sdata),
-                     Channel(id=xch, topic=topic_, message_encoding=menc, schema_id=xsid, metadata={})]
-            self.extra[cls] = (xch, enc)
-            self.extra_channels[kind] = xch
-            self._seq[xch] = 0
+        side = [(TENSION, schema.TensionRecord, schema.encode_tension, schema.TENSION_TOPIC,
+                 schema.TENSION_SCHEMA_NAME, schema.TENSION_SCHEMA_TEXT.encode()),
+                (PREVIEW, schema.PreviewRecord, schema.encode_preview, schema.PREVIEW_TOPIC,
+                 schema.PREVIEW_SCHEMA_NAME, schema.PREVIEW_SCHEMA_TEXT.encode()),
+                (SETPOINT, schema.SetpointRecord, schema.encode_setpoint, schema.SETPOINT_TOPIC,
+                 schema.SETPOINT_SCHEMA_NAME, schema.SETPOINT_SCHEMA_TEXT.encode())]
+        self.channel = 0
+        for k, a in enumerate(axes):
+            routes: dict[type, tuple[int, Any]] = {}
+            ch = channel(schema.axis_topic(topic, a.name, multi), schema_name, schema_encoding, schema_data,
+                         message_encoding)
+            if k == 0:
+                self.channel = ch
+            else:
+                routes[schema.TickRecord] = (ch, encode)
+                self._add_route(TICK | k << AXIS_SHIFT, ch)
+            on = {TENSION: a.tension, PREVIEW: a.preview, SETPOINT: a.setpoints}
+            for kind, cls, enc, topic_, sname, sdata in side:
+                if on[kind]:
+                    xch = channel(schema.axis_topic(topic_, a.name, multi), sname, schema.SCHEMA_ENCODING, sdata,
+                                  schema.MESSAGE_ENCODING)
+                    routes[cls] = (xch, enc)
+                    self._add_route(kind | k << AXIS_SHIFT, xch)
+            self.routes.append(routes)
+        if events:          # one channel for every axis (an event about one carries its name)
+            xch = channel(schema.EVENT_TOPIC, schema.EVENT_SCHEMA_NAME, schema.EVENT_SCHEMA_ENCODING,
+                          EVENT_SCHEMA_DATA, schema.EVENT_MESSAGE_ENCODING)
+            for routes in self.routes:
+                routes[schema.EventRecord] = (xch, encode_event)
+            self._add_route(EVENT, xch)
+        self.extra = self.routes[0]
         self.tension_channel: int | None = self.extra_channels.get(TENSION)
         # mcap's Writer puts Schema and Channel records into the first chunk only: damage to that
         # chunk would cost every tick of a file without a summary (a crash). The same records,
@@ -167,6 +202,10 @@ class McapSink:
         self.written_here = 0
         self.record_size = 9 + 22 + schema.PAYLOAD_SIZE
 
+    def _add_route(self, kind: int, chan: int) -> None:
+        self.extra_channels[kind] = chan
+        self._seq[chan] = 0
+
     def will_finish_chunk(self, k: int) -> bool:
         """Whether adding ``k`` more typical records will make mcap finish a chunk."""
         return self.chunk_fill + k * self.record_size > self.chunk_size
@@ -179,7 +218,11 @@ class McapSink:
         extra = self.extra
         tick = self._tick
         for rec in records:
-            if extra and rec.__class__ in extra:
+            cls = rec.__class__
+            if cls is tuple:            # (tick, t_ns, record, axis): a record of another axis
+                self._write_routed(rec)
+                continue
+            if extra and cls in extra:
                 self._write_extra(rec)
                 continue
             try:
@@ -255,6 +298,26 @@ class McapSink:
             return
         self._add_extra(chan, max(0, rec[1] + self.offset_ns), data)
 
+    def _write_routed(self, item: tuple) -> None:
+        """A record of axis ``item[3]`` (:func:`routed`) to that axis's channel of its class."""
+        rec, k = (item[2], item[3]) if len(item) == 4 else (None, None)
+        if k == 0:
+            self.write_iter((rec,))
+            return
+        route = self.routes[k].get(rec.__class__) if isinstance(k, int) and 0 < k < len(self.routes) else None
+        if route is None:
+            name = rec.__class__.__name__
+            self._reject(ValueError(f"no channel for a {name} of axis {k} in this log"))
+            return
+        chan, encode = route
+        try:
+            data = encode(rec)
+            t = rec[1] + self.offset_ns
+        except _UNENCODABLE as e:
+            self._reject(e)
+            return
+        self._add_extra(chan, t if t > 0 else 0, data)
+
     def _add_extra(self, chan: int, t: int, data: bytes) -> None:
         seq = self._seq[chan]
         self.mcap.add_message(chan, t, data, t, seq & 0xFFFFFFFF)
@@ -266,6 +329,34 @@ class McapSink:
     def finish(self) -> None:
         self.mcap.finish()
         self.stream.flush()
+
+
+def routed(axis: int, rec: Any) -> tuple:
+    """The queue item of a record of axis ``axis``: its tick and t_ns first (where the writer
+    thread's pacing and rotation read a record's), then the record and the axis. A plain tuple:
+    the cheapest thing to build on the loop thread (the records themselves are NamedTuples)."""
+    return (rec[0], rec[1], rec, axis)
+
+
+def axis_list(axes: Sequence[Any] | None, multi: bool, axis_metadata: Mapping[str, Any] | None = None, *,
+              tension: bool = False, setpoints: bool = False, preview: bool = False) -> list[schema.AxisChannels]:
+    """The axes of a log as AxisChannels (from JSON lists too: the writer process's arguments);
+    without ``axes`` the one axis of the other arguments. ValueError for what cannot be a log's axes."""
+    if axes is None:
+        out = [schema.AxisChannels(DEFAULT_AXIS, bool(tension), bool(setpoints), bool(preview))]
+    else:
+        if tension or setpoints or preview:
+            raise ValueError("give the channels of each axis in axes, not as tension/setpoints/preview")
+        out = [schema.AxisChannels(*a) for a in axes]
+    names = [a.name for a in out]
+    if not out or not all(isinstance(n, str) and n and "/" not in n for n in names) or len(set(names)) != len(names):
+        raise ValueError(f"the axes of a log need unique non-empty names without '/', got {names}")
+    if not multi and len(out) != 1:
+        raise ValueError(f"a one-axis log (multi False) has one axis, got {names}")
+    unknown = sorted(set(axis_metadata or ()) - set(names))
+    if unknown:
+        raise ValueError(f"metadata for axes {unknown} that the log does not have ({names})")
+    return out
 
 
 def tick_sink(stream: Any, **kwargs: Any) -> McapSink:

@@ -6,11 +6,11 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
-from typing import Iterable
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from bowdend.log import schema
 from bowdend.log.logfiles import open_log_file
-from bowdend.log.sink import _COMPRESSION, _check_metadata, _clock_metadata, tick_sink
+from bowdend.log.sink import _COMPRESSION, _check_metadata, _clock_metadata, routed, tick_sink
 
 
 @dataclass(frozen=True)
@@ -45,11 +45,16 @@ def write_log(
     tension: bool = False,
     setpoints: bool = False,
     preview: bool = False,
+    axes: Sequence[Any] | None = None,
+    multi: bool = False,
+    axis_metadata: Mapping[str, Mapping[str, str]] | None = None,
 ) -> WriterStats:
     """Write ``records`` synchronously (offline tools, tests, benchmarks).
 
     Same file layout as :class:`TickLogWriter` (``records`` may hold the other channels'
-    records too, in time order).  ``offset_ns`` overrides the monotonic-to-wall offset
+    records too, in time order).  With ``axes`` (``schema.AxisChannels``; ``multi``: the
+    per-axis topics) an item ``(k, record)`` is a record of axis k (what ``writer.axis(k).write``
+    logs), a bare record axis 0's.  ``offset_ns`` overrides the monotonic-to-wall offset
     (default: measured now).  Raises on I/O errors and on records that cannot be encoded.
     """
     if compression not in _COMPRESSION:
@@ -68,8 +73,11 @@ def write_log(
             tension=tension,
             setpoints=setpoints,
             preview=preview,
+            axes=axes,
+            multi=multi,
+            axis_metadata=axis_metadata,
         )
-        sink.write_iter(records)
+        sink.write_iter(records if axes is None else _routed(records))
         sink.finish()
         size = f.tell()
     if sink.first_reject is not None:
@@ -82,3 +90,13 @@ def write_log(
         busy_ns=time.perf_counter_ns() - t0,
     )
 
+
+
+def _routed(records: Iterable[Any]) -> Iterator[Any]:
+    """``(k, record)`` items as the sink's queue items of axis k."""
+    for r in records:
+        if r.__class__ is tuple and len(r) == 2:
+            k, rec = r
+            yield rec if k == 0 else routed(k, rec)
+        else:
+            yield r

@@ -36,12 +36,13 @@ import collections
 import os
 import threading
 import time
-from typing import Any
+from typing import Any, Mapping, Sequence
 
 from bowdend.log import schema
 from bowdend.log.logfiles import LogPathError, apply_retention, open_log_file, part_path
 from bowdend.log.pacing import _PacedDrain
-from bowdend.log.sink import _COMPRESSION, _T_NS, EVENT, McapSink, _check_metadata, _clock_metadata
+from bowdend.log.ports import ThreadAxis
+from bowdend.log.sink import _COMPRESSION, _T_NS, EVENT, McapSink, _check_metadata, _clock_metadata, axis_list
 from bowdend.log.writelog import WriterStats, write_log
 
 __all__ = ["LogPathError", "TickLogWriter", "WriterStats", "open_log_file", "write_log"]
@@ -93,6 +94,9 @@ class TickLogWriter(_PacedDrain):
         setpoints: bool = False,
         encoded: bool = False,
         preview: bool = False,
+        axes: Sequence[Any] | None = None,
+        multi: bool = False,
+        axis_metadata: Mapping[str, Mapping[str, str]] | None = None,
     ) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -115,9 +119,14 @@ class TickLogWriter(_PacedDrain):
         self.rotate_ns = int(rotate_s * 1e9)
         self.keep_bytes = int(keep_bytes)
         self.retention_glob = retention_glob
-        self.tension = tension     # also a /bowdend/tension channel (TensionRecords in the queue)
-        self.setpoints = setpoints  # also /bowdend/setpoint_in (SetpointRecords); /bowdend/event always
-        self.preview = preview     # also a /bowdend/preview channel (PreviewRecords)
+        # The axes and their channels (axis 0's: what ``write`` logs; a one-axis log without axes:
+        # also a /bowdend/tension, /bowdend/setpoint_in, /bowdend/preview channel as asked);
+        # /bowdend/event always. multi: the per-axis topics /bowdend/<name>/... (issue #19).
+        self.axes = axis_list(axes, multi, axis_metadata, tension=tension, setpoints=setpoints, preview=preview)
+        self.multi = bool(multi)
+        self.axis_metadata = {k: _check_metadata(v) for k, v in (axis_metadata or {}).items()}
+        self.tension, self.setpoints, self.preview = self.axes[0][1:]
+        self._ports: list[Any] = [self] + [ThreadAxis(self, k) for k in range(1, len(self.axes))]
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
         self._period_ns = 1_000_000  # re-estimated from the records' tick and t_ns
@@ -156,10 +165,17 @@ class TickLogWriter(_PacedDrain):
         else:
             self._dropped_loop += 1
 
+    def axis(self, i: int) -> Any:
+        """The writer of axis ``i``'s records (its ``write`` as this one's: O(1), never blocks, never
+        raises); axis 0's is this writer. IndexError for an axis the log does not have."""
+        if not 0 <= i < len(self._ports):
+            raise IndexError(f"axis {i}: the log has {len(self._ports)} axes")
+        return self._ports[i]
+
     def write_encoded(self, kind: int, payload: bytes) -> None:
         """Queue one encoded payload (``kind``: :data:`bowdend.log.sink.TICK`, ``TENSION``,
-        ``PREVIEW``, ``SETPOINT`` or ``EVENT``) of a writer made with ``encoded=True``; it reaches the file
-        as it is. Same contract as :meth:`write`."""
+        ``PREVIEW``, ``SETPOINT`` or ``EVENT``, or ``kind | k << AXIS_SHIFT`` for axis k) of a writer
+        made with ``encoded=True``; it reaches the file as it is. Same contract as :meth:`write`."""
         if self._accepting and len(self._q) < self.max_queue:
             self._q.append((kind, payload))
         else:
@@ -218,9 +234,9 @@ class TickLogWriter(_PacedDrain):
                 offset_ns=self.offset_ns,
                 clock_metadata=self._clock,
                 max_chunk_age_ns=self.max_chunk_age_ns,
-                tension=self.tension,
-                setpoints=self.setpoints,
-                preview=self.preview,
+                axes=self.axes,
+                multi=self.multi,
+                axis_metadata=self.axis_metadata,
             )
             f.flush()  # header + metadata reach the OS now: fail here, not in the thread
         except BaseException:
@@ -404,4 +420,5 @@ class TickLogWriter(_PacedDrain):
     def _fail(self, e: BaseException) -> None:
         self._error = e
         self._accepting = False
+
 
