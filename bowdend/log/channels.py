@@ -1,5 +1,6 @@
 """Reading the log's channels other than /bowdend/tick: /bowdend/tension, /bowdend/preview,
-/bowdend/setpoint_in and /bowdend/event.
+/bowdend/setpoint_in and /bowdend/event (in a log of several axes, the first three per axis:
+``axis=`` a name, :mod:`bowdend.log.load`).
 
 These are small and optional, so they go through the ``mcap`` library's own reader
 rather than bowdend's chunk reader, which is built for the tick channel's speed.
@@ -20,7 +21,8 @@ import numpy as np
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
-from bowdend.log import schema
+from bowdend.errors import UsageError
+from bowdend.log import load, schema
 from bowdend.log.events import decode_event
 
 # What mcap's StreamReader raises where a file ends early or is damaged is not one class: a
@@ -65,23 +67,43 @@ def _rows(paths: Paths, topic: str, schema_name: str, decode: Callable[[bytes], 
     return np.array(rows, dtype=dtype)
 
 
-def read_tension(path: Paths) -> np.ndarray:
-    """The /bowdend/tension rows (structured array of ``schema.TENSION_DTYPE``, in file order);
-    empty when the log has no tension channel."""
-    return _rows(path, schema.TENSION_TOPIC, schema.TENSION_SCHEMA_NAME, schema.decode_tension, schema.TENSION_DTYPE)
+def _topic(paths: Paths, topic: str, axis: str | None) -> str:
+    """``topic`` of ``axis`` (None: the first) in the log's layout (its first file's); a name it
+    does not have is a UsageError. A one-axis log asked for no axis: the topic, unread."""
+    files = _files(paths)
+    if not files:
+        return topic
+    try:
+        lay = load.layout(files[0])
+    except UsageError:
+        if axis is None:
+            return topic        # unreadable: the reader says so as it always did
+        raise
+    if axis is None and not lay.multi:
+        return topic
+    name, multi = load.resolve(files[0], axis, lay)
+    return schema.axis_topic(topic, name, multi)
 
 
-def read_preview(path: Paths) -> np.ndarray:
-    """The /bowdend/preview rows, the controller's delay estimate per tick (structured array of
-    ``schema.PREVIEW_DTYPE``, in file order); empty when the log has no preview channel."""
-    return _rows(path, schema.PREVIEW_TOPIC, schema.PREVIEW_SCHEMA_NAME, schema.decode_preview, schema.PREVIEW_DTYPE)
+def read_tension(path: Paths, axis: str | None = None) -> np.ndarray:
+    """The /bowdend/tension rows of ``axis`` (None: the first; structured array of
+    ``schema.TENSION_DTYPE``, in file order); empty when the axis has no tension channel."""
+    return _rows(path, _topic(path, schema.TENSION_TOPIC, axis), schema.TENSION_SCHEMA_NAME, schema.decode_tension,
+                 schema.TENSION_DTYPE)
 
 
-def read_setpoints(path: Paths) -> np.ndarray:
-    """The /bowdend/setpoint_in rows, the setpoints as they arrived (structured array of
-    ``schema.SETPOINT_DTYPE``, in arrival order); empty when the run took no setpoints."""
-    return _rows(path, schema.SETPOINT_TOPIC, schema.SETPOINT_SCHEMA_NAME, schema.decode_setpoint,
-                 schema.SETPOINT_DTYPE)
+def read_preview(path: Paths, axis: str | None = None) -> np.ndarray:
+    """The /bowdend/preview rows of ``axis`` (None: the first), the controller's delay estimate per
+    tick (structured array of ``schema.PREVIEW_DTYPE``, in file order); empty when it has none."""
+    return _rows(path, _topic(path, schema.PREVIEW_TOPIC, axis), schema.PREVIEW_SCHEMA_NAME, schema.decode_preview,
+                 schema.PREVIEW_DTYPE)
+
+
+def read_setpoints(path: Paths, axis: str | None = None) -> np.ndarray:
+    """The /bowdend/setpoint_in rows of ``axis`` (None: the first), the setpoints as they arrived
+    (structured array of ``schema.SETPOINT_DTYPE``, in arrival order); empty when it took none."""
+    return _rows(path, _topic(path, schema.SETPOINT_TOPIC, axis), schema.SETPOINT_SCHEMA_NAME,
+                 schema.decode_setpoint, schema.SETPOINT_DTYPE)
 
 
 def read_events(path: Paths) -> list[schema.EventRecord]:

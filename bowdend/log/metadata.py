@@ -13,6 +13,8 @@ Keys (all values are strings, as MCAP metadata wants):
 ``controller_lag``     JSON {params: LagParams, gamma_delay}: a rival mode with preview_s auto
 ``period_s``           ``repr`` of the loop period, s
 ``initial_command``    ``hold``: the controller starts from the command held while enabling
+``axes``               a log of several axes: JSON list of their names; the keys of
+                       :data:`AXIS_KEYS` are then in each axis's ``bowdend/axis/<name>`` record
 
 ``params_from_metadata`` and ``controller_from_metadata`` rebuild the controller the
 daemon ran from these alone (``replay --verify`` re-runs it bit for bit).
@@ -42,12 +44,15 @@ from bowdend.log.jsonsafe import jsonable
 from bowdend.log.reader import TickTable
 from bowdend.log.sink import METADATA_NAME
 
-__all__ = ["KEYS", "PARAMS_OF_MODE", "written", "metadata_of", "mode_of", "mode_label", "period_s",
+__all__ = ["KEYS", "AXIS_KEYS", "PARAMS_OF_MODE", "written", "metadata_of", "mode_of", "mode_label", "period_s",
            "controller_json", "rebuild", "params_from_metadata", "controller_from_metadata"]
 
 #: Every key :func:`written` may write (``controller_feedback`` only with feedback on).
 KEYS = ("version", "config", "config_source", "controller_mode", "controller", "period_s",
         "initial_command", "controller_feedback", "controller_lag")
+#: The keys of :func:`written` that are one axis's: a log of several axes has them in each axis's
+#: ``bowdend/axis/<name>`` record and not in ``bowdend`` (issue #19); the rest are the run's.
+AXIS_KEYS = ("controller_mode", "controller", "controller_feedback", "controller_lag", "initial_command")
 #: The params dataclass each non-backlash mode logs in its ``controller`` metadata.
 PARAMS_OF_MODE: dict[str, type] = {"hysteresis": hy.HysteresisParams, "bouc-wen": bw.BoucWenParams}
 

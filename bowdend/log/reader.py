@@ -40,7 +40,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from bowdend.log import integrity
+from bowdend.log import integrity, schema
 from bowdend.log.integrity import Damage
 from bowdend.log.mcaprecords import (
     _REC_HEAD,
@@ -65,9 +65,13 @@ __all__ = ["Damage", "DamagedLogWarning", "TickTable", "TruncatedLogWarning", "r
 
 
 def read_ticks(
-    path: str | os.PathLike[str], *, validate_crc: bool = False, threads: int | None = None
+    path: str | os.PathLike[str], *, validate_crc: bool = False, threads: int | None = None,
+    topic: str = schema.TOPIC,
 ) -> TickTable:
     """Read every tick of a bowdend MCAP log into numpy columns.
+
+    ``topic``: the tick channel to read (a log of several axes has ``/bowdend/<axis>/tick``,
+    ``schema.axis_topic``); only a channel of the tick schema on it counts (``has_tick_channel``).
 
     Never raises for a truncated file (see module doc).  ``validate_crc`` also checks
     each chunk's CRC32; a damaged chunk is skipped with a :class:`DamagedLogWarning`.
@@ -81,7 +85,7 @@ def read_ticks(
         size = os.fstat(f.fileno()).st_size
         buf: Any = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
     try:
-        return _read(buf, size, path, validate_crc, threads)
+        return _read(buf, size, path, validate_crc, threads, topic)
     finally:
         if isinstance(buf, mmap.mmap):
             try:
@@ -204,8 +208,8 @@ def _process(mv: memoryview, tasks: list[tuple[int, int, int]], st: _State, vali
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int) -> TickTable:
-    st = _State(path, size)
+def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int, topic: str) -> TickTable:
+    st = _State(path, size, topic)
     truncated = False
     reason = ""
     data_crc: bool | None = None
@@ -278,6 +282,7 @@ def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int) -> T
         topics=st.topics,
         has_tick_channel=bool(st.tick_channels),
         data_crc_ok=data_crc,
+        topic=topic,
     )
 
 

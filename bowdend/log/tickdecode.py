@@ -37,9 +37,10 @@ from bowdend.log.ticktable import DamagedLogWarning, _Columns
 
 
 class _State:
-    def __init__(self, path: str, size: int) -> None:
+    def __init__(self, path: str, size: int, topic: str = schema.TOPIC) -> None:
         self.path = path
         self.size = size
+        self.topic = topic    # the one tick channel read (a log of several axes has one per axis)
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
         self.tick_channels: set[int] = set()
         self.tick_channel: int | None = None  # the one channel, if exactly one
@@ -100,7 +101,7 @@ class _State:
             return  # repeated channel record
         sch = self.schemas.get(sid)
         self.topics[topic] = sch[0] if sch is not None else ""
-        is_tick = sch is not None and sch[0] == schema.SCHEMA_NAME
+        is_tick = sch is not None and sch[0] == schema.SCHEMA_NAME and topic == self.topic
         if not is_tick:
             self.other_channels.add(cid)
             return
@@ -149,10 +150,12 @@ class _State:
             if (
                 (arr["_opcode"] == OP_MESSAGE).all()
                 and (arr["_length"] == _RECORD_LENGTH).all()
-                and (arr["_channel"] == cid).all()
                 and (arr["_cdr"] == _CDR_HEADER_U32).all()
             ):
                 self.messages += len(arr)
+                mine = arr["_channel"] == cid
+                if not mine.all():     # the ticks of several axes interleaved: this one's
+                    arr = arr[mine]
                 self.cols.append(arr, arr["_log_time"], self.estimate())
                 return
         self._on_records_slow(data, p)

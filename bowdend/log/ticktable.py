@@ -42,6 +42,8 @@ class TickTable:
         topics: dict[str, str] | None = None,
         has_tick_channel: bool = True,
         data_crc_ok: bool | None = None,
+        topic: str = schema.TOPIC,
+        axis: str = "axis0",
     ) -> None:
         self.columns = columns
         self.log_time = log_time
@@ -52,7 +54,9 @@ class TickTable:
         self.path = path
         self.damage: list[Damage] = list(damage or [])       # what was lost, in file order
         self.topics: dict[str, str] = dict(topics or {})     # every channel's topic -> schema name
-        self.has_tick_channel = has_tick_channel             # a /bowdend/tick channel was defined
+        self.has_tick_channel = has_tick_channel             # a channel on ``topic`` of the tick schema was defined
+        self.topic = topic                                   # the tick channel read (/bowdend/<axis>/tick: issue #19)
+        self.axis = axis                                     # its axis's name (bowdend.log.load sets it)
         self.data_crc_ok = data_crc_ok                       # DataEnd's CRC checked (None: none stored / not asked)
 
     def __getitem__(self, name: str) -> np.ndarray:

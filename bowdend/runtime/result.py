@@ -6,18 +6,19 @@ benches read these without running anything.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from bowdend.config import Config
 from bowdend.control.backlash import Backlash
 from bowdend.control.metrics import ErrorSummary
 from bowdend.errors import EXIT_FAULT, EXIT_OK, EXIT_UNCONFIRMED
-from bowdend.log.metadata import written
+from bowdend.log.metadata import AXIS_KEYS, written
 
 NAN = math.nan
 
@@ -94,6 +95,27 @@ def log_metadata(cfg: Config, controller: Any) -> dict[str, str]:
     return written(config_text=cfg.text, config_source=cfg.source, period_s=cfg.period_s, mode=mode,
                    params=params, feedback=getattr(controller, "feedback", None),
                    lag=getattr(controller, "lag_params", None), lag_gamma=getattr(controller, "lag_gamma", 0.0))
+
+
+def log_metadata_axes(cfg: Config, axes: Sequence[tuple[str, Any]], multi: bool
+                      ) -> tuple[dict[str, str], dict[str, dict[str, str]]]:
+    """(the ``bowdend`` record, {axis name: its ``bowdend/axis/<name>`` record}) of a run of the
+    ``(name, controller)`` pairs ``axes``, in order. One axis of a one-axis config (``multi``
+    False): :func:`log_metadata`'s record and no per-axis ones, as every log before several axes.
+    Several: the run's keys and ``axes`` (JSON list of the names) in the main record, each axis's
+    controller keys (metadata.AXIS_KEYS) in its own."""
+    if not multi:
+        if len(axes) != 1:
+            raise ValueError(f"a one-axis config has one axis, got {len(axes)}")
+        return log_metadata(cfg, axes[0][1]), {}
+    main: dict[str, str] = {}
+    per_axis: dict[str, dict[str, str]] = {}
+    for name, controller in axes:
+        meta = log_metadata(cfg, controller)
+        per_axis[name] = {k: v for k, v in meta.items() if k in AXIS_KEYS}
+        main = main or {k: v for k, v in meta.items() if k not in AXIS_KEYS}
+    main["axes"] = json.dumps([name for name, _ in axes])
+    return main, per_axis
 
 
 def controller_detail(controller: Any) -> dict[str, str]:
