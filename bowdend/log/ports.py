@@ -55,23 +55,24 @@ class ThreadAxis:
     """``TickLogWriter.axis(k)`` for k > 0: queues ``(tick, t_ns, record, k)`` (sink.routed), so the
     writer thread's pacing and rotation read a tick and t_ns where they read a record's."""
 
-    __slots__ = ("_w", "_k")
+    __slots__ = ("_w", "_k", "_q", "_max")
 
     def __init__(self, w: Any, k: int) -> None:
         self._w = w
         self._k = k
+        self._q = w._q            # the writer's queue and bound, fixed for its life
+        self._max = w.max_queue
 
     def write(self, rec: Any) -> None:
         """Queue one record of this axis: ``TickLogWriter.write``'s contract."""
-        w = self._w
-        if w._accepting and len(w._q) < w.max_queue:
+        q = self._q
+        if self._w._accepting and len(q) < self._max:
             try:
-                item = (rec[0], rec[1], rec, self._k)
+                q.append((rec[0], rec[1], rec, self._k))
             except Exception:  # noqa: BLE001 - not a record: the sink counts it as rejected
-                item = (None, None, rec, self._k)
-            w._q.append(item)
+                q.append((None, None, rec, self._k))
         else:
-            w._dropped_loop += 1
+            self._w._dropped_loop += 1
 
 
 class ProcAxis:

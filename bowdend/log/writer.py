@@ -126,7 +126,6 @@ class TickLogWriter(_PacedDrain):
         self.multi = bool(multi)
         self.axis_metadata = {k: _check_metadata(v) for k, v in (axis_metadata or {}).items()}
         self.tension, self.setpoints, self.preview = self.axes[0][1:]
-        self._ports: list[Any] = [self] + [ThreadAxis(self, k) for k in range(1, len(self.axes))]
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
         self._period_ns = 1_000_000  # re-estimated from the records' tick and t_ns
@@ -152,6 +151,8 @@ class TickLogWriter(_PacedDrain):
         self._last_t: int | None = None   # t_ns of the tick the last batch ended in (rotation)
         self._written_before = 0   # records in files already rotated out
         self._rejected_before = 0  # records rejected by the sinks of those files
+        # writer.axis(k): axis 0 is this writer, the others queue their records tagged (bowdend.log.ports)
+        self._ports: list[Any] = [self] + [ThreadAxis(self, k) for k in range(1, len(self.axes))]
 
     # ------------------------------------------------------------------ loop side
     def write(self, rec: schema.TickRecord | schema.TensionRecord | schema.PreviewRecord | schema.SetpointRecord
