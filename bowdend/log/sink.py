@@ -212,7 +212,8 @@ class McapSink:
 
     def write_iter(self, records: Iterable[Any]) -> None:
         """Encode ``records`` (TickRecords; Tension-, Preview-, Setpoint-, EventRecords when the
-        sink has their channel) and add them to the file; unencodable ones are counted and skipped."""
+        sink has their channel: axis 0's; another axis's as :func:`routed` items) and add them to
+        the file; unencodable ones are counted and skipped."""
         encode = self.encode
         off = self.offset_ns
         extra = self.extra
@@ -236,8 +237,9 @@ class McapSink:
 
     def write_encoded(self, items: Iterable[tuple[int, bytes]]) -> None:
         """Add payloads that arrive encoded (the log writer process gets them so from the pipe):
-        ``(TICK | TENSION | PREVIEW | SETPOINT, payload)``, each a complete CDR payload (header included)
-        of :mod:`bowdend.log.schema`, or ``(EVENT, events.pack_event(rec))``. Nothing is decoded:
+        ``(TICK | TENSION | PREVIEW | SETPOINT, payload)`` (axis k > 0 of a log of several axes:
+        ``kind | k << AXIS_SHIFT``), each a complete CDR payload (header included) of
+        :mod:`bowdend.log.schema`, or ``(EVENT, events.pack_event(rec))``. Nothing is decoded:
         a message's time is the ``t_ns`` at its fixed offset (an event's: its first 8 bytes).
         A payload of a channel this log does not have is rejected."""
         off = self.offset_ns

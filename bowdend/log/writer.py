@@ -18,6 +18,7 @@ bounded even if the disk stalls.
 File layout (see :mod:`bowdend.log.schema`)::
 
     magic, Header, Metadata "bowdend" (caller's dict), Metadata "bowdend/clock",
+    [Metadata "bowdend/axis/<name>" per axis of a log of several axes],
     Schema, Channel (outside any chunk: every chunk decodes without the first one),
     Chunk[Schema, Channel, Message...], MessageIndex, Chunk[Message...], MessageIndex, ...,
     DataEnd, summary (schemas, channels, statistics, chunk/metadata indexes), Footer, magic
