@@ -36,6 +36,7 @@ from bowdend.runtime.snapshot import STEP_RING
 from bowdend.runtime.inputs import Inputs
 from bowdend.runtime.refsource import STREAM_START
 from bowdend.runtime.result import RunResult, expand_log_path, log_metadata  # noqa: F401 - re-exported
+from bowdend.runtime.result import log_metadata_axes
 from bowdend.runtime.timing import Ticker, Wake, setup_realtime, teardown_realtime
 
 NAN = math.nan
@@ -426,18 +427,14 @@ class Daemon:
                 and all(ax.motor_stale < ax.stale_limit and ax.joint_stale < ax.stale_limit for ax in self.axes))
 
     def run(self) -> RunResult:
-        if self.log_path is not None and not self.cfg.multi:      # TEMP until the per-axis writer lands
-            self.writer = open_writer(self.cfg, self.log_path, log_metadata(self.cfg, self.axis.controller),
-                                      self.retention_glob, tension=self.axis.tension is not None,
-                                      setpoints=True, preview=self.axis.logs_preview)
-            self.axis.log = self.writer
-        elif self.log_path is not None:
+        if self.log_path is not None:
+            main, per_axis = log_metadata_axes(self.cfg, [(ax.name, ax.controller) for ax in self.axes],
+                                               self.cfg.multi)
             channels = [schema.AxisChannels(ax.name, tension=ax.tension is not None,
                                             setpoints=True,    # a change may make it a stream
                                             preview=ax.logs_preview) for ax in self.axes]
-            self.writer = open_writer(self.cfg, self.log_path, log_metadata(self.cfg, self.axis.controller),
-                                      self.retention_glob, axes=channels, multi=self.cfg.multi,
-                                      axis_metadata=[log_metadata(ax.cfg, ax.controller) for ax in self.axes])
+            self.writer = open_writer(self.cfg, self.log_path, main, self.retention_glob, axes=channels,
+                                      multi=self.cfg.multi, axis_metadata=per_axis)
             for i, ax in enumerate(self.axes):
                 ax.log = self.writer.axis(i)
         lp = self.cfg.loop
