@@ -102,7 +102,10 @@ def _cell(v: Any, fmt: str) -> str:
     return fmt.format(v)
 
 
-def format_table(rows: Sequence[dict[str, Any]], lead: Sequence[tuple[str, str, str]] = (("log", "file", "{}"),),
+LEAD = (("log", "file", "{}"),)
+
+
+def format_table(rows: Sequence[dict[str, Any]], lead: Sequence[tuple[str, str, str]] = LEAD,
                  markdown: bool = False) -> str:
     """The rows as aligned text (or a Markdown table); ``file`` cells show the file name."""
     cols = list(lead) + list(COLUMNS)
@@ -126,7 +129,8 @@ def files_of(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def cmd(args: Any) -> int:
-    """`bowdend replay [FILE] --compare A.mcap B.mcap … [--plot OUT] [--json] [--window S]`."""
+    """`bowdend replay [FILE] --compare A.mcap B.mcap … [--plot OUT] [--json] [--window S] [--axis NAME]`
+    (a log of several axes: a row per axis, or only --axis NAME's)."""
     from bowdend.errors import UsageError
     from bowdend.errors import EXIT_DAMAGED
     from bowdend.log.jsonsafe import jsonable
@@ -137,22 +141,28 @@ def cmd(args: Any) -> int:
     files = files_of(([args.path] if args.path else []) + list(args.compare))
     if not files:
         raise UsageError("--compare: no *.mcap logs in the folders given")
+    from bowdend.analysis.axes import is_multi, names
     tables, notes = [], []
     for f in files:
-        table, warn = load(f)
-        tables.append(table)
-        notes += [f"{f.name}: {w}" for w in warn]
+        for name in names(f, getattr(args, "axis", None)):    # a log of several axes: one row per axis
+            table, warn = load(f, axis=name)
+            tables.append(table)
+            notes += [f"{f.name}: {w}" for w in warn if f"{f.name}: {w}" not in notes]
     window = args.window or CONV_WINDOW_S
     rows = [row(t, window) for t in tables]
+    for r, t in zip(rows, tables):
+        if is_multi(t):
+            r["axis"] = t.axis
     if args.plot:
         from bowdend.analysis import plots
-        plots.save_compare(tables, [f"{Path(r['file']).name} ({r['mode']})" for r in rows], args.plot)
+        plots.save_compare(tables, [f"{Path(r['file']).name}{' ' + r['axis'] if 'axis' in r else ''} ({r['mode']})"
+                                    for r in rows], args.plot)
     if args.json:
         import json
         print(json.dumps(jsonable({"window_s": window, "factor": CONV_FACTOR, "rows": rows, "warnings": notes}),
                          indent=2))
     else:
-        print(format_table(rows))
+        print(format_table(rows, LEAD + ((("axis", "axis", "{}"),) if any("axis" in r for r in rows) else ())))
         print(f"t_conv: start of the first {window:g} s window after which every window's RMSE stays below "
               f"{CONV_FACTOR:g}x the last-half RMSE; travel: sum |command step| over RUNNING ticks")
         for n in notes:

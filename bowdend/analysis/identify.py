@@ -20,6 +20,10 @@ model that ``controller.mode: hysteresis`` inverts (``control.hysteresis``:
 joint(k) ≈ w(motor(k − L)), validity enforced) and prints ``controller.hysteresis``
 with the same drive fit's ``preview_s``.
 
+A log of several axes (an ``axes:`` config) is fitted axis by axis and printed as the
+config's ``axes:`` list, each fit under its axis's ``name`` (JSON: ``axes``, one object per
+axis); ``--axis NAME`` fits that one only.
+
 `bowdend identify --live -c RIG.yaml` first drives a slow triangular sweep on the
 rig with the controller off (mode none, feedback off) and logs it, then fits that log.
 """
@@ -46,6 +50,7 @@ from bowdend.analysis.identify_fit import (  # noqa: F401 - the fitting maths, r
     play,
     quantum,
 )
+from bowdend.analysis.axes import axis_config, axis_of
 from bowdend.commands import plain_text
 from bowdend.errors import UsageError
 from bowdend.log.reader import TickTable
@@ -117,7 +122,7 @@ def transport_ticks_of(table: TickTable) -> int:
     text = table.metadata.get("bowdend", {}).get("config")
     if text:
         try:
-            return config.parse(text, "<log>").controller.transport_ticks
+            return axis_config(config.parse(text, "<log>"), axis_of(table)).controller.transport_ticks
         except Exception:  # noqa: BLE001 - a config of another version: fall back to the default
             pass
     return 2
@@ -252,10 +257,11 @@ def identify_hysteresis_log(table: TickTable, period_s: float | None = None) -> 
 
 # --- command line -----------------------------------------------------------------------
 
-def read_log(path: str | Path) -> TickTable:
-    """The log (replay.load); its reader warnings (truncation, damage) go to stderr."""
+def read_log(path: str | Path, axis: str | None = None) -> TickTable:
+    """The log (one axis of it: ``axis`` None is the first); its reader warnings (truncation,
+    damage) go to stderr."""
     from bowdend.log.load import load
-    table, notes = load(path)
+    table, notes = load(path, axis=axis)
     for note in notes:
         print(f"bowdend: warning: {note}", file=sys.stderr)
     return table
@@ -307,13 +313,33 @@ def cmd_identify(args: argparse.Namespace) -> int:
         if args.set or args.config:
             raise UsageError("-c/--set only apply to identify --live")
         path = Path(args.file)
-    table = read_log(path)
-    ident = identify_hysteresis_log(table) if args.model == "hysteresis" else identify(table)
-    if args.json:
-        print(json.dumps({"file": str(path), **ident.as_dict()}, indent=2))
+    from bowdend.analysis.axes import is_multi, names
+    fits = []
+    for name in names(path, args.axis):
+        table = read_log(path, name)
+        try:
+            ident = identify_hysteresis_log(table) if args.model == "hysteresis" else identify(table)
+        except UsageError as exc:
+            raise UsageError(f"axis {name}: {exc}" if is_multi(table) else str(exc)) from None
+        fits.append((name if is_multi(table) else None, ident))
+    if fits[0][0] is None:          # a one-axis log: as it always was
+        ident = fits[0][1]
+        print(json.dumps({"file": str(path), **ident.as_dict()}, indent=2) if args.json else ident.yaml(str(path)))
+    elif args.json:
+        print(json.dumps({"file": str(path), "axes": [{"axis": n, **i.as_dict()} for n, i in fits]}, indent=2))
     else:
-        print(ident.yaml(str(path)))
+        print(axes_yaml([(str(n), i.yaml(f"{path} --axis {n}")) for n, i in fits]))
     return code
+
+
+def axes_yaml(blocks: list[tuple[str, str]]) -> str:
+    """The fits of several axes as the ``axes:`` list of a config (each axis's block, comments
+    included, under its ``name``), so each pastes where that axis is configured."""
+    lines = ["axes:"]
+    for name, text in blocks:
+        lines.append(f"  - name: {name}")
+        lines += [f"    {line}" for line in text.splitlines()]
+    return "\n".join(lines)
 
 
 def register(sub: Any) -> None:
@@ -322,6 +348,8 @@ def register(sub: Any) -> None:
                        description=plain_text(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", nargs="?", help="MCAP log of a run with motion through the gap in both directions")
     p.add_argument("--json", action="store_true", help="print the fit as JSON instead of YAML")
+    p.add_argument("--axis", metavar="NAME", help="a log of several axes (axes: config): fit only this axis "
+                   "(default: every axis, printed as the axes: list)")
     p.add_argument("--model", choices=("backlash", "hysteresis"), default="backlash",
                    help="backlash: m, c_r, c_l of controller.initial (default); hysteresis: the Su/Do model of "
                         "controller.mode hysteresis (controller.hysteresis)")

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from bowdend.log.schema import Phase
+from bowdend.analysis.axes import is_multi
 from bowdend.analysis.verify import metadata_of, mode_label, period_s
 
 MAX_POINTS = 20_000     # per line; longer runs are decimated (min/max envelope for the error)
@@ -59,6 +60,8 @@ def _envelope(ax: Any, t: np.ndarray, y: np.ndarray, **kw: Any) -> None:
 def _title(table: Any) -> str:
     meta = metadata_of(table)
     name = Path(table.path).name if getattr(table, "path", "") else "log"
+    if is_multi(table):
+        name += f" axis {table.axis}"
     return f"{name} - bowdend {meta.get('version', '?')}, controller mode {mode_label(meta)}"
 
 

@@ -11,6 +11,10 @@
     bowdend replay LOG.mcap --set controller.gamma=0.2 --plant fit|sim
                                                  what-if: close the loop offline on a plant model
     bowdend replay logs/                         every *.mcap in a folder, one row each
+    bowdend replay LOG.mcap --axis knee          a log of several axes (an axes: config) has one row per
+                                                 axis; --axis NAME reports that one in full (every option
+                                                 above, --compare too, takes it); --csv/--plot write
+                                                 OUT-<axis>.csv/.png per axis when several are reported
     bowdend replay --compare A.mcap B.mcap …     one table: mode, RMSE, peak, last-half RMSE/peak, convergence
                 [--plot overlay.png] [--json]    time, command travel (see bowdend/compare.py); overlay plot
 
@@ -43,8 +47,16 @@ from bowdend.log.jsonsafe import jsonable
 from bowdend.log.load import load
 from bowdend.log.reader import TickTable
 from bowdend.log.schema import FIELD_NAMES, Flag, Phase
+from bowdend.analysis.axes import axis_of, is_multi, output_path
+from bowdend.analysis.axes import names as axis_names
+from bowdend.analysis.replay_text import (  # noqa: F401 - the report's text, re-exported from its old home
+    AXIS_COLUMNS,
+    ROW_COLUMNS,
+    damage_of,
+    format_report,
+    format_rows,
+)
 from bowdend.analysis.verify import metadata_of, mode_label, mode_of, period_s
-from bowdend.textfmt import number as _f
 
 NICE_WINDOWS_S = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0)
 MAX_WINDOWS = 12
@@ -114,129 +126,6 @@ def analyse(table: TickTable, window_s: float | None = None, notes: list[str] | 
     return out
 
 
-def damage_of(table: TickTable) -> list[dict[str, Any]]:
-    """Each damaged stretch of the log: where, why, how many ticks it held (from its
-    MessageIndex records, when they survive) and between which read ticks they belonged."""
-    tick = table["tick"]
-    n = len(table)
-    out = []
-    for d in table.damage:
-        after = int(tick[d.row - 1]) if 0 < d.row <= n else None
-        before = int(tick[d.row]) if d.row < n else None
-        out.append({**d.as_dict(), "after_tick": after, "before_tick": before,
-                    "lost": _lost_text(after, before, d.messages)})
-    return out
-
-
-def _lost_text(after: int | None, before: int | None, messages: int | None) -> str:
-    count = f"{messages} ticks lost" if messages is not None else "ticks lost"
-    if after is None and before is None:
-        return f"{count}, no tick around them could be read"
-    if after is None:
-        return f"{count}, up to tick {before - 1}"
-    if before is None:
-        return f"{count}, from tick {after + 1}"
-    if before - after > 1:
-        return f"{count}, ticks {after + 1}-{before - 1}"
-    return f"{count}, between ticks {after} and {before}"
-
-
-# --- output -----------------------------------------------------------------------------
-
-
-
-def _log_status(r: dict[str, Any]) -> str:
-    parts = []
-    if r["damaged"]:
-        lost = "; ".join(d["lost"] for d in r["damage"])
-        text = f"DAMAGED: {r['damaged_chunks']} damaged chunk(s) skipped" + (f": {lost}" if lost else "")
-        if r["data_crc_ok"] is False:
-            text += "; the data section fails its CRC"
-        parts.append(text + f"; {r['recovered_ticks']} ticks read")
-    if r["truncated"]:
-        parts.append(f"TRUNCATED: recovered {r['recovered_ticks']} ticks ({r['duration_s']:.3f} s) up to the last "
-                     f"complete chunk")
-    return "; ".join(parts) if parts else "complete"
-
-
-def _fault_text(r: dict[str, Any]) -> str:
-    if not r["fault"]:
-        return "none"
-    return (f"FAULT flag on {r['fault_ticks']} ticks, first at tick {r['first_fault_tick']} "
-            f"({r['first_fault_phase']})")
-
-
-def format_report(r: dict[str, Any]) -> str:
-    phases = ", ".join(f"{k} {v}" for k, v in r["phases"].items())
-    lines = [
-        f"file             {r['file']} (bowdend {r['version'] or '?'}, mode {r['mode'] or '?'})",
-        f"log              {_log_status(r)}",
-        f"duration         {r['duration_s']:.3f} s, {r['ticks']} ticks ({r['running_ticks']} tracking, "
-        f"{r['tracking_s']:.3f} s), missed deadlines {r['missed_deadlines']}",
-        f"tracking RMSE    {_f(r['rmse'], unit=' rad')} (last half {_f(r['rmse_last_half'], unit=' rad')})",
-        f"peak error       {_f(r['peak'], unit=' rad')} (last half {_f(r['peak_last_half'], unit=' rad')})",
-        f"estimates        m={_f(r['m'], '.4f')} c_r={_f(r['c_r'], '+.4f')} c_l={_f(r['c_l'], '+.4f')} rad (final)",
-        f"step_ns          p50 {_f(r['step_ns_p50'], '.0f')}, p99 {_f(r['step_ns_p99'], '.0f')} "
-        f"(wake late p50 {_f(r['wake_late_ns_p50'], '.0f')}, p99 {_f(r['wake_late_ns_p99'], '.0f')})",
-        f"phases           {phases}; last record {r['last_phase']}",
-        f"faults           {_fault_text(r)}",
-        f"flags (tracking) stale motor {r['stale_motor_ticks']}, stale joint {r['stale_joint_ticks']}, "
-        f"rate-limited {r['rate_limited_ticks']}, projected {r['projected_ticks']}, "
-        f"adaptation skipped {r['adapt_skipped_ticks']}",
-    ]
-    for w in r["warnings"]:
-        lines.append(f"warning          {w}")
-    if r["windows"]:
-        lines += ["", f"  window ({r['window_s']:g} s)    ticks   RMSE [rad]   peak [rad]"]
-        for w in r["windows"]:
-            span = f"{w['t_s']:g}-{w['t_s'] + r['window_s']:g} s"
-            lines.append(f"  {span:<18}{w['ticks']:>6}   {_f(w['rmse']):>10}   {_f(w['peak']):>10}")
-    if "verify" in r:
-        lines += ["", r["verify"]["text"]]
-    return "\n".join(lines)
-
-
-ROW_COLUMNS = (("file", "file", "{}"), ("dur s", "duration_s", "{:.1f}"), ("ticks", "ticks", "{}"),
-               ("missed", "missed_deadlines", "{}"), ("RMSE", "rmse", "{:.3e}"),
-               ("RMSE 2nd half", "rmse_last_half", "{:.3e}"), ("peak", "peak", "{:.3e}"),
-               ("m", "m", "{:.4f}"), ("c_r", "c_r", "{:+.4f}"), ("c_l", "c_l", "{:+.4f}"),
-               ("step p99 us", "step_ns_p99", "{:.0f}"), ("faults", "fault_ticks", "{}"))
-
-
-def format_rows(rows: list[dict[str, Any]]) -> str:
-    headers = [h for h, _, _ in ROW_COLUMNS] + ["log"]
-    if any("verify" in r for r in rows):
-        headers.append("verify")
-    table: list[list[str]] = []
-    for r in rows:
-        if "error" in r:
-            table.append([Path(r["file"]).name] + ["-"] * (len(headers) - 2) + [f"error: {r['error']}"])
-            continue
-        cells = []
-        for _, key, fmt in ROW_COLUMNS:
-            v = r[key]
-            if key == "file":
-                v = Path(v).name
-            elif key == "step_ns_p99" and isinstance(v, float) and math.isfinite(v):
-                v = v / 1e3
-            cells.append("n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v))
-        cells.append("damaged" if r["damaged"] else ("truncated" if r["truncated"] else "ok"))
-        if "verify" in headers:
-            cells.append(_verify_cell(r["verify"]) if "verify" in r else "-")
-        table.append(cells)
-    widths = [max(len(h), *(len(row[i]) for row in table)) if table else len(h) for i, h in enumerate(headers)]
-    fmt_row = "  ".join("{:<%d}" % w if i == 0 else "{:>%d}" % w for i, w in enumerate(widths))
-    return "\n".join([fmt_row.format(*headers)] + [fmt_row.format(*row) for row in table])
-
-
-def _verify_cell(v: dict[str, Any]) -> str:
-    if v["ok"]:
-        return "ok (continued)" if v.get("continued_from") else "ok"
-    if v.get("unverifiable"):
-        return "cannot (damaged)" if "damaged" in v["unverifiable"] else "cannot (mid-run)"
-    return f"FAIL tick {v['first_difference']['tick']}"
-
-
 def write_csv(table: TickTable, path: str | Path) -> None:
     """The tick table, one row per tick, columns in schema order (floats round-trip)."""
     cols = [table[name] for name in FIELD_NAMES]
@@ -279,10 +168,12 @@ def earlier_parts(path: Path) -> list[Path] | None:
     return parts if all(p.is_file() for p in parts) else None
 
 
-def verify_file(path: Path, table: TickTable, cache: dict[Path, Any]) -> Any:
-    """verify() of one log; a rotated part continues the controller state of the parts before it."""
+def verify_file(path: Path, table: TickTable, cache: dict[Any, Any]) -> Any:
+    """verify() of one log (one axis of it); a rotated part continues the controller state of
+    the parts before it (the same axis of each)."""
     from bowdend.analysis.verify import VerifyResult, verify
-    key = path.resolve()
+    axis = axis_of(table)
+    key = (path.resolve(), axis)
     if key in cache:
         return cache[key]
     if table.damaged_chunks or table.data_crc_ok is False:
@@ -297,7 +188,7 @@ def verify_file(path: Path, table: TickTable, cache: dict[Path, Any]) -> Any:
         parts = earlier_parts(path)
         if parts:
             prev = parts[-1]
-            prev_result = cache.get(prev.resolve()) or verify_file(prev, load(prev)[0], cache)
+            prev_result = cache.get((prev.resolve(), axis)) or verify_file(prev, load(prev, axis=axis)[0], cache)
             if prev_result.ok and prev_result.final_state is not None:
                 state, previous = prev_result.final_state, prev.name
     show = _progress(f"verify {path.name}") if len(table) > 500_000 and sys.stderr.isatty() else None
@@ -306,9 +197,14 @@ def verify_file(path: Path, table: TickTable, cache: dict[Path, Any]) -> Any:
     return result
 
 
-def _one(path: Path, args: argparse.Namespace, cache: dict[Path, Any] | None = None) -> tuple[dict[str, Any], int]:
-    table, notes = load(path)
+def _one(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = None, axis: str | None = None,
+         several: bool = False) -> tuple[dict[str, Any], int]:
+    """The report of one axis of a log (``axis`` None: the first); ``several``: other axes of
+    the same log are written too, so its --csv / --plot file names carry the axis."""
+    table, notes = load(path, axis=axis)
     report = analyse(table, args.window, notes)
+    if is_multi(table):
+        report["axis"] = table.axis
     code = 0
     if args.verify:
         v = verify_file(path, table, {} if cache is None else cache)
@@ -317,7 +213,7 @@ def _one(path: Path, args: argparse.Namespace, cache: dict[Path, Any] | None = N
     if report["damaged"]:
         code = EXIT_DAMAGED
     if args.csv:
-        write_csv(table, args.csv)
+        write_csv(table, output_path(args.csv, table.axis, several))
     after = None
     if args.set or args.plant:
         from bowdend.analysis import whatif
@@ -326,8 +222,32 @@ def _one(path: Path, args: argparse.Namespace, cache: dict[Path, Any] | None = N
         after = w
     if args.plot:
         from bowdend.analysis import plots
-        plots.save(table, args.plot, whatif=after)
+        plots.save(table, output_path(args.plot, table.axis, several), whatif=after)
     return report, code
+
+
+def _log(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = None) -> list[tuple[dict[str, Any], int]]:
+    """The report of each axis --axis selects (every axis by default), in the log's order."""
+    chosen = axis_names(path, getattr(args, "axis", None))
+    return [_one(path, args, cache, name, len(chosen) > 1) for name in chosen]
+
+
+def _print_rows(rows: list[dict[str, Any]]) -> None:
+    """The table of several logs or axes, then what does not fit in a cell: the warnings (once
+    per file), the reason of a failed verify and the what-if tables."""
+    from bowdend.analysis import whatif
+    print(format_rows(rows))
+    seen: set[tuple[str, str]] = set()
+    for r in rows:
+        label = Path(r["file"]).name + (f" axis {r['axis']}" if "axis" in r else "")
+        for w in r.get("warnings", []):
+            if (r["file"], w) not in seen:
+                seen.add((r["file"], w))
+                print(f"warning: {w}")
+        if "verify" in r and not r["verify"]["ok"]:  # the reason, in full
+            print(f"{label}: {r['verify']['text']}")
+        if "whatif" in r:
+            print(f"\n{label}: " + whatif.format_side_by_side(r, r["whatif"]))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -348,28 +268,29 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if not files:
             raise UsageError(f"{target}: no *.mcap files in this folder")
         rows, code = [], 0
-        cache: dict[Path, Any] = {}
+        cache: dict[Any, Any] = {}
         for f in files:
             try:
-                report, c = _one(f, args, cache)
+                results = _log(f, args, cache)
             except UsageError as exc:
-                report, c = {"file": str(f), "error": str(exc)}, 1
-            rows.append(report)
-            code = max(code, c)
+                results = [({"file": str(f), "error": str(exc)}, 1)]
+            rows += [r for r, _ in results]
+            code = max([code] + [c for _, c in results])
         if args.json:
             print(json.dumps(jsonable({"directory": str(target), "logs": rows}), indent=2))
         else:
-            print(format_rows(rows))
-            for r in rows:
-                for w in r.get("warnings", []):
-                    print(f"warning: {w}")
-                if "verify" in r and not r["verify"]["ok"]:  # the reason, in full
-                    print(f"{Path(r['file']).name}: {r['verify']['text']}")
+            _print_rows(rows)
         return code
-    report, code = _one(target, args)
-    if args.json:
-        print(json.dumps(jsonable(report), indent=2))
+    results = _log(target, args)
+    reports = [r for r, _ in results]
+    code = max(c for _, c in results)
+    if args.json:       # a log of several axes: one shape, whatever --axis selects
+        print(json.dumps(jsonable({"file": str(target), "axes": reports} if "axis" in reports[0] else reports[0]),
+                         indent=2))
+    elif len(reports) > 1:
+        _print_rows(reports)
     else:
+        report = reports[0]
         print(format_report(report))
         if "whatif" in report:
             from bowdend.analysis import whatif
@@ -391,6 +312,8 @@ def register(sub: Any) -> None:
     p.add_argument("--verify", action="store_true",
                    help="re-run the controller on the logged inputs and compare the commands bit for bit")
     p.add_argument("--csv", metavar="OUT.csv", help="export the tick table")
+    p.add_argument("--axis", metavar="NAME", help="a log of several axes (axes: config): report only this axis "
+                   "(default: every axis, one row each)")
     p.add_argument("--window", type=float, metavar="S", help="window for the per-window RMSE/peak (default: auto)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="what-if: change a config key (e.g. controller.gamma=0.2) and re-run offline")

@@ -24,6 +24,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from bowdend.analysis.axes import axis_of, events_for
 from bowdend.analysis.bits import same
 from bowdend.control import adaptive as ad
 from bowdend.control import feedback as fbk
@@ -168,7 +169,7 @@ def preview_input(table: TickTable, ticks: np.ndarray) -> dict[str, list[float]]
     """The /bowdend/preview columns at each of ``ticks`` (NaN where a tick has no row), None
     when the log has no such channel (a fixed preview without the #18 switch: nothing to feed)."""
     from bowdend.log.channels import read_preview
-    rows = read_preview(table.path) if table.path else np.zeros(0)
+    rows = read_preview(table.path, axis=axis_of(table)) if table.path else np.zeros(0)
     if not len(rows):
         return None
     index = {t: i for i, t in enumerate(rows["tick"].astype(np.int64).tolist())}
@@ -184,7 +185,7 @@ def tension_input(table: TickTable, ticks: np.ndarray, result: "VerifyResult") -
     """The tension the controller was given at each of ``ticks``: the /bowdend/tension row of
     the same tick, 0.0 where the sensor had no value yet (logged NaN), as the daemon feeds it."""
     from bowdend.log.channels import read_tension
-    rows = read_tension(table.path) if table.path else np.zeros(0)
+    rows = read_tension(table.path, axis=axis_of(table)) if table.path else np.zeros(0)
     by_tick = dict(zip(rows["tick"].astype(np.int64).tolist(), rows["tension"].tolist())) if len(rows) else {}
     missing = 0
     out = []
@@ -285,7 +286,7 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
     # Changes made at run time (bowdend set): from their tick on, the controller they made.
     bounds: list[tuple[int, modes.Controller]] = [(0, controller)]
     from bowdend.log.channels import read_events, read_setpoints
-    events = read_events(table.path) if table.path else []
+    events = events_for(read_events(table.path), axis_of(table)) if table.path else []     # this axis's
     for tick, changed in controller_changes(events, meta):
         i = int(np.searchsorted(ticks_all, tick))
         if i == 0:
@@ -314,7 +315,7 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
     result.final_state = state
     if events:
         from bowdend.analysis import verify_stream
-        result.stream = verify_stream.check(table, events, read_setpoints(table.path))
+        result.stream = verify_stream.check(table, events, read_setpoints(table.path, axis=axis_of(table)))
     e = np.array(est, dtype=np.float64).reshape(-1, 3)
     again = {"command": np.array(commands, dtype=np.float64), "error": np.array(errors, dtype=np.float64),
              "m": e[:, 0], "c_r": e[:, 1], "c_l": e[:, 2]}

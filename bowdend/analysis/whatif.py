@@ -36,6 +36,7 @@ from bowdend.control import metrics
 from bowdend.errors import UsageError
 from bowdend.log.reader import TickTable
 from bowdend.log.schema import FIELD_NAMES, Flag, Phase
+from bowdend.analysis.axes import axis_of, logged_config
 from bowdend.analysis.verify import metadata_of, params_from_metadata, period_s
 
 _F32 = struct.Struct("<f")
@@ -220,8 +221,10 @@ def run(table: TickTable, sets: list[str], plant_kind: str = "fit") -> WhatIf:
     meta = metadata_of(table)
     if not meta.get("config"):
         raise UsageError("the log has no 'config' metadata: cannot rebuild its settings for a what-if run")
-    cfg0 = config.parse(meta["config"], meta.get("config_source") or "<log config>")
-    cfg1 = config.override(cfg0, sets) if sets else cfg0
+    # the axis's own config (a log of several axes: --set controller.… changes every axis and
+    # axis.NAME.… that one, as `bowdend run --set` does)
+    _, cfg0 = logged_config(meta, axis_of(table))
+    _, cfg1 = logged_config(meta, axis_of(table), sets) if sets else (None, cfg0)
     params0 = params_from_metadata(meta)
     params1 = build.controller_params(cfg1) if sets else params0
     rows = np.flatnonzero(table["phase"] == Phase.RUNNING)
