@@ -109,7 +109,7 @@ def format_table(rows: Sequence[dict[str, Any]], lead: Sequence[tuple[str, str, 
                  markdown: bool = False) -> str:
     """The rows as aligned text (or a Markdown table); ``file`` cells show the file name."""
     cols = list(lead) + list(COLUMNS)
-    body = [[Path(r[k]).name if k == "file" else _cell(r.get(k), f) for _, k, f in cols] for r in rows]
+    body = [[Path(r[k]).name if k == "file" else _cell(r.get(k, "-"), f) for _, k, f in cols] for r in rows]
     heads = [h for h, _, _ in cols]
     if markdown:
         lines = ["| " + " | ".join(heads) + " |", "|" + "|".join("---" if i < len(lead) + 1 else "---:"

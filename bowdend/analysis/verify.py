@@ -165,11 +165,17 @@ def recompute(controller: modes.Controller, state: Any, reference: list[float],
     return commands, errors, est, flags, state
 
 
+def _axis(table: TickTable) -> dict[str, str]:
+    """The channel readers' ``axis`` argument for the table's axis (none for a one-axis log)."""
+    name = axis_of(table)
+    return {} if name is None else {"axis": name}
+
+
 def preview_input(table: TickTable, ticks: np.ndarray) -> dict[str, list[float]] | None:
     """The /bowdend/preview columns at each of ``ticks`` (NaN where a tick has no row), None
     when the log has no such channel (a fixed preview without the #18 switch: nothing to feed)."""
     from bowdend.log.channels import read_preview
-    rows = read_preview(table.path, axis=axis_of(table)) if table.path else np.zeros(0)
+    rows = read_preview(table.path, **_axis(table)) if table.path else np.zeros(0)
     if not len(rows):
         return None
     index = {t: i for i, t in enumerate(rows["tick"].astype(np.int64).tolist())}
@@ -185,7 +191,7 @@ def tension_input(table: TickTable, ticks: np.ndarray, result: "VerifyResult") -
     """The tension the controller was given at each of ``ticks``: the /bowdend/tension row of
     the same tick, 0.0 where the sensor had no value yet (logged NaN), as the daemon feeds it."""
     from bowdend.log.channels import read_tension
-    rows = read_tension(table.path, axis=axis_of(table)) if table.path else np.zeros(0)
+    rows = read_tension(table.path, **_axis(table)) if table.path else np.zeros(0)
     by_tick = dict(zip(rows["tick"].astype(np.int64).tolist(), rows["tension"].tolist())) if len(rows) else {}
     missing = 0
     out = []
@@ -315,7 +321,7 @@ def verify(table: TickTable, params: ad.ControllerParams | modes.Controller | No
     result.final_state = state
     if events:
         from bowdend.analysis import verify_stream
-        result.stream = verify_stream.check(table, events, read_setpoints(table.path, axis=axis_of(table)))
+        result.stream = verify_stream.check(table, events, read_setpoints(table.path, **_axis(table)))
     e = np.array(est, dtype=np.float64).reshape(-1, 3)
     again = {"command": np.array(commands, dtype=np.float64), "error": np.array(errors, dtype=np.float64),
              "m": e[:, 0], "c_r": e[:, 1], "c_l": e[:, 2]}
