@@ -24,7 +24,8 @@ _ids = count()
 
 TWO = """
 can: {{interface: virtual, channel: {ch}-a}}
-loop: {{priority: null}}
+loop: {{priority: null, rate_hz: 250}}
+safety: {{max_missed: 0.9}}    # 2 cores shared by many test runs: a late tick is no fault here
 controller: {{mode: adaptive}}
 sim: {{enabled: true}}
 axes:
@@ -78,7 +79,8 @@ def logs(tmp_path_factory):
         cfg = config.parse(TWO.format(ch=ch), "two.yaml")
         result = runner.run(cfg, duration=3.0, log_path=d / "two.mcap")
         assert result.exit_code == 0, result.fault
-        one = config.override(config.load(None), [f"can.channel={ch}-c", "loop.priority=null", "reference.frequency=2"])
+        one = config.override(config.load(None), [f"can.channel={ch}-c", "loop.priority=null", "loop.rate_hz=250",
+                                                  "safety.max_missed=0.9", "reference.frequency=2"])
         assert runner.run(one, duration=1.0, log_path=d / "one.mcap").exit_code == 0
     finally:
         mp.undo()
@@ -260,3 +262,82 @@ def test_one_axis_log_prints_as_before(logs, capsys):
     assert "axes" not in json.loads(js) and "axis" not in json.loads(js)
     _, ident, _ = _main(capsys, "identify", one)
     assert "axes:" not in ident and ident.splitlines()[-3] == "controller:"
+
+
+# --- a streamed reference on one axis, a log rotated into parts ------------------------------
+STREAMED = """
+can: {{interface: virtual, channel: {ch}-a}}
+loop: {{priority: null, rate_hz: 250}}
+safety: {{max_missed: 0.9}}    # 2 cores shared by many test runs: a late tick is no fault here
+log: {{rotate_s: 1.0}}
+sim: {{enabled: true}}
+axes:
+  - name: hip
+    motor: {{protocol: odrive, node_id: 1}}
+    joint: {{protocol: cia406, node_id: 5}}
+    controller: {{mode: fixed}}
+    reference: {{kind: stream, port: {port}, offset: 0.0}}
+  - name: knee
+    motor: {{protocol: odrive, node_id: 2}}
+    joint: {{protocol: cia406, node_id: 6, can: {{interface: virtual, channel: {ch}-b}}}}
+    controller: {{mode: adaptive}}
+"""
+
+
+@pytest.fixture(scope="module")
+def streamed(tmp_path_factory):
+    """A run whose hip follows setpoints sent over UDP (loopback) and whose log rotates each
+    second: run.mcap, run-0001.mcap, ... (the hip: main at 578d6c8 receives a stream for the
+    first axis only, runtime/inputs.py)"""
+    import threading
+    import time
+
+    from bowdend.runtime import runner
+    from bowdend.stream.sender import SetpointSender
+    from tests.support.net import free_udp_port
+    d = tmp_path_factory.mktemp("streamed")
+    port = free_udp_port()
+    cfg = config.parse(STREAMED.format(ch=f"t19s-{os.getpid()}-{next(_ids)}", port=port), "streamed.yaml")
+    stop = threading.Event()
+
+    def send() -> None:
+        with SetpointSender("127.0.0.1", port) as tx:
+            t0 = time.monotonic()
+            while not stop.is_set():
+                tx.send(0.1 * math.sin(2 * math.pi * 0.8 * (time.monotonic() - t0)))
+                time.sleep(0.002)
+
+    sender = threading.Thread(target=send, daemon=True)
+    mp = pytest.MonkeyPatch()
+    try:
+        _per_axis_metadata(mp)
+        sender.start()
+        result = runner.run(cfg, duration=2.5, log_path=d / "run.mcap")
+    finally:
+        stop.set()
+        sender.join()
+        mp.undo()
+    assert result.exit_code == 0, result.fault
+    return d
+
+
+def test_a_stream_on_one_axis_verifies_on_that_axis_only(streamed, capsys):
+    code, out, _ = _main(capsys, "replay", streamed / "run.mcap", "--verify", "--json")
+    assert code == 0
+    by = {r["axis"]: r["verify"] for r in json.loads(out)["axes"]}
+    assert by["hip"]["ok"] and by["knee"]["ok"], by
+    assert "stream" not in by["knee"]                   # the hip's stream start is not the knee's
+    assert by["hip"]["stream"]["setpoints"] > 50 and by["hip"]["stream"]["differing"] == 0
+
+
+def test_a_rotated_part_continues_each_axis_own_state(streamed, capsys):
+    parts = sorted(p.name for p in streamed.glob("*.mcap"))
+    assert parts[:2] == ["run-0001.mcap", "run.mcap"] or parts[:2] == ["run-0001.mcap", "run-0002.mcap"]
+    code, out, _ = _main(capsys, "replay", streamed / "run-0001.mcap", "--verify", "--json")
+    assert code == 0
+    by = {r["axis"]: r["verify"] for r in json.loads(out)["axes"]}
+    for name, mode in (("hip", "fixed"), ("knee", "adaptive")):
+        assert by[name]["ok"] and by[name]["continued_from"] == "run.mcap" and by[name]["mode"] == mode
+    code, out, _ = _main(capsys, "replay", streamed, "--verify")
+    assert code == 0
+    assert out.count("ok (continued)") == 2 * (len(parts) - 1)
