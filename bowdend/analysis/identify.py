@@ -274,10 +274,12 @@ def sweep(cfg: Any, log_path: str | Path, frequency: float = SWEEP_FREQUENCY, am
     Shared by ``identify --live`` and the benches that identify their own rig."""
     from bowdend import config
     from bowdend.runtime import runner
-    sets = ["controller.mode=none", "controller.feedback={kp: 0, ki: 0, kd: 0}", "reference.kind=triangle",
-            f"reference.frequency={frequency}"]
+    ref = ["reference.kind=triangle", f"reference.frequency={frequency}"]
     if amplitude is not None:
-        sets.append(f"reference.amplitude={amplitude}")
+        ref.append(f"reference.amplitude={amplitude}")
+    if getattr(cfg, "multi", False):     # each axis has its own reference: every axis sweeps
+        ref = [f"axis.{ax.name}.{s}" for ax in cfg.axes for s in ref]
+    sets = ["controller.mode=none", "controller.feedback={kp: 0, ki: 0, kd: 0}", *ref]
     cfg = config.override(cfg, sets)
     duration = duration if duration is not None else SWEEP_PERIODS / frequency
     print(f"bowdend identify: sweeping {cfg.reference.amplitude} rad at {frequency} Hz (triangle, "
