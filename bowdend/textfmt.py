@@ -24,3 +24,28 @@ def delay_line(delay: dict | None) -> str | None:
     return (f"preview          {ms:.1f} ms (auto): {delay.get('transport_ticks')} transport ticks, drive lag "
             f"{number(1e3 * delay['drive_lag_s'], '.1f', ' ms')}, residual "
             f"{number(1e3 * delay['residual_lag_s'], '+.1f', ' ms')}")
+
+
+def table(header: list[str], rows: list[list[str]], indent: str = "  ") -> list[str]:
+    """Columns aligned to their widest cell: the one-row-per-axis tables of the summary and
+    `bowdend status` for a config with several axes."""
+    widths = [max(len(str(c)) for c in col) for col in zip(header, *rows)]
+    return [indent + "  ".join(str(c).ljust(w) for c, w in zip(line, widths)).rstrip() for line in [header, *rows]]
+
+
+def preview_cell(delay: dict | None) -> str:
+    """The preview of one axis in a table cell: ``12.0 ms`` (fixed) or ``12.0 ms auto``."""
+    if not delay or delay.get("preview_s") is None:
+        return "n/a"
+    return f"{1e3 * float(delay['preview_s']):.1f} ms" + (" auto" if delay.get("estimated") else "")
+
+
+def estimate_cells(a: dict) -> list[str]:
+    """m, c_r, c_l of one axis (a dict with those keys, or with ``estimates`` holding them)."""
+    e = a.get("estimates") or a
+    return [number(e.get("m"), ".4f"), number(e.get("c_r"), "+.4f"), number(e.get("c_l"), "+.4f")]
+
+
+def counters(d: dict) -> str:
+    """A dict of counters as one line's text: ``received 10, malformed 0``."""
+    return ", ".join(f"{k} {v}" for k, v in d.items())

@@ -12,9 +12,13 @@ costs the daemon nothing beyond the cap. Decoding stays in the daemon
 Child → parent lines on stdout, after ``ready <port>``:
 
     sp <base64 of the message payload>      one per forwarded message, in arrival order
+    spa <i> <base64 of the payload>         the same for axis i > 0 of a config with several axes
     stats <JSON object of counters>         cumulative, sent when they changed (≤ 10 Hz) and at exit
 
 Base64 because a Publish panel sends pretty-printed JSON (newlines in the payload).
+
+With several axes each has its own topic, ``/bowdend/<name>/setpoint`` (:func:`topic`), and
+a message goes to the stream of the axis whose topic it came on; the rate cap is one for all.
 """
 
 from __future__ import annotations
@@ -36,19 +40,30 @@ BURST_S = 0.02
 COUNTERS = ("forwarded", "ignored", "oversize", "limited")
 
 
-def setpoint_line(payload: bytes) -> str:
-    """The line that carries one client message to the daemon."""
-    return "sp " + base64.b64encode(payload).decode("ascii") + "\n"
+def topic(name: str, multi: bool) -> str:
+    """The setpoint topic of one axis: :data:`TOPIC` for a one-axis config, else /bowdend/<name>/setpoint."""
+    return f"/bowdend/{name}/setpoint" if multi else TOPIC
+
+
+def setpoint_line(payload: bytes, axis: int = 0) -> str:
+    """The line that carries one client message for ``axis`` to the daemon."""
+    b64 = base64.b64encode(payload).decode("ascii")
+    return f"sp {b64}\n" if axis == 0 else f"spa {axis} {b64}\n"
 
 
 def parse_line(line: bytes | str) -> tuple[str, Any]:
-    """("sp", payload bytes), ("stats", dict) or ("?", the line) for anything else,
-    including a line that does not parse: the reader counts it, never raises."""
+    """("sp", payload bytes) (axis 0), ("spa", (axis, payload bytes)), ("stats", dict) or
+    ("?", the line) for anything else, including a line that does not parse: the reader
+    counts it, never raises."""
     text = line.decode("ascii", errors="replace") if isinstance(line, bytes) else line
     kind, _, rest = text.strip().partition(" ")
     try:
         if kind == "sp":
             return "sp", base64.b64decode(rest, validate=True)
+        if kind == "spa":
+            index, _, b64 = rest.partition(" ")
+            if index.isdigit() and 0 < int(index) < 1000:
+                return "spa", (int(index), base64.b64decode(b64, validate=True))
         if kind == "stats":
             obj = json.loads(rest)
             if isinstance(obj, dict) and all(isinstance(obj.get(k), int) for k in COUNTERS):
@@ -85,13 +100,14 @@ class SetpointIntake:
     """The ``foxglove.websocket.ServerListener`` of the server child when setpoints are
     accepted. Callbacks come on the SDK's threads; one lock orders the output lines."""
 
-    def __init__(self, out: TextIO, max_hz: float) -> None:
+    def __init__(self, out: TextIO, max_hz: float, topics: list[str] | None = None) -> None:
         self.out = out
+        self.topics = {t: i for i, t in enumerate(topics or [TOPIC])}     # topic -> axis index
         self.cap = RateCap(max_hz, max(1.0, max_hz * BURST_S))
         self.server: Any = None         # set once started: warnings go to the clients as status
         self.counts = dict.fromkeys(COUNTERS, 0)
         self._sent: dict[str, int] | None = None
-        self._accepted: set[tuple[int, int]] = set()      # (client id, client channel id)
+        self._accepted: dict[tuple[int, int], int] = {}   # (client id, client channel id) -> axis
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
@@ -99,22 +115,25 @@ class SetpointIntake:
     # --- ServerListener ---------------------------------------------------------------
 
     def on_client_advertise(self, client: Any, channel: Any) -> None:
-        if channel.topic == TOPIC and channel.encoding == ENCODING:
+        axis = self.topics.get(channel.topic)
+        if axis is not None and channel.encoding == ENCODING:
             with self._lock:
-                self._accepted.add((client.id, channel.id))
+                self._accepted[(client.id, channel.id)] = axis
             return
-        if channel.topic == TOPIC:
-            self._warn(f"bowdend: {TOPIC} takes encoding {ENCODING!r} only, not {channel.encoding!r}: ignored")
+        if axis is not None:
+            self._warn(f"bowdend: {channel.topic} takes encoding {ENCODING!r} only, not {channel.encoding!r}: ignored")
         else:
-            self._warn(f"bowdend: client publishing is accepted on {TOPIC} only; {channel.topic!r} ignored")
+            self._warn(f"bowdend: client publishing is accepted on {', '.join(self.topics)} only; "
+                       f"{channel.topic!r} ignored")
 
     def on_client_unadvertise(self, client: Any, client_channel_id: int) -> None:
         with self._lock:
-            self._accepted.discard((client.id, client_channel_id))
+            self._accepted.pop((client.id, client_channel_id), None)
 
     def on_message_data(self, client: Any, client_channel_id: int, data: bytes) -> None:
         with self._lock:
-            if (client.id, client_channel_id) not in self._accepted:
+            axis = self._accepted.get((client.id, client_channel_id))
+            if axis is None:
                 self.counts["ignored"] += 1
             elif len(data) > MAX_MESSAGE:
                 self.counts["oversize"] += 1
@@ -122,7 +141,7 @@ class SetpointIntake:
                 self.counts["limited"] += 1
             else:
                 self.counts["forwarded"] += 1
-                self._write(setpoint_line(bytes(data)))
+                self._write(setpoint_line(bytes(data), axis))
 
     # --- stats ------------------------------------------------------------------------
 

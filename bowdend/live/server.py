@@ -8,16 +8,19 @@ GIL of its own; the daemon only writes each decimated record's CDR bytes to our
 stdin, a pipe it never waits on.
 
 Protocol, parent → child on stdin: frames of ``<I q>`` (payload length, log_time ns)
-then the payload. Child → parent on stdout: one line, ``ready <port>`` once bound or
+then the payload; the length word's top byte is the channel's index in ``--topic`` (0, the
+one channel of a one-axis config, leaves the word the plain length), the low 24 bits the
+length (a tick record is 140 bytes). Child → parent on stdout: one line, ``ready <port>`` once bound or
 ``error <message>``. EOF on stdin (the daemon stopped or died) ends the child.
 
 With ``--accept-setpoints MAX_HZ`` (live.accept_setpoints) the server also advertises
 Foxglove's ``clientPublish`` capability (encoding json) and forwards client messages on
-``/bowdend/setpoint``, at most MAX_HZ per second, as further stdout lines
-(:mod:`bowdend.live.intake`). Without it no capability is advertised and a client's
-publishing is refused by the SDK, as before.
+``/bowdend/setpoint`` (or each ``--setpoint-topic``: one per axis of a config with several),
+at most MAX_HZ per second, as further stdout lines (:mod:`bowdend.live.intake`). Without it
+no capability is advertised and a client's publishing is refused by the SDK, as before.
 
     python -m bowdend.live.server --host H --port P [--name N] [--backlog K] [--accept-setpoints MAX_HZ]
+        [--topic T ...] [--setpoint-topic T ...]
 """
 
 from __future__ import annotations
@@ -30,6 +33,13 @@ from bowdend import child
 from bowdend.log import schema
 
 HEADER = struct.Struct("<Iq")
+CHANNEL_SHIFT = 24             # the length word: channel index << 24 | payload length
+MAX_CHANNELS = 1 << (32 - CHANNEL_SHIFT)
+
+
+def header(size: int, log_time: int, channel: int = 0) -> bytes:
+    """A frame's header: ``size`` payload bytes for ``channel`` (its index in --topic)."""
+    return HEADER.pack(channel << CHANNEL_SHIFT | size, log_time)
 
 
 def read_exact(stream, n: int) -> bytes | None:
@@ -43,35 +53,43 @@ def read_exact(stream, n: int) -> bytes | None:
     return buf
 
 
-def frames(stream):
-    """(log_time_ns, payload) for every frame until EOF."""
+def channel_frames(stream):
+    """(channel index, log_time_ns, payload) for every frame until EOF."""
+    mask = (1 << CHANNEL_SHIFT) - 1
     while True:
         head = read_exact(stream, HEADER.size)
         if head is None:
             return
-        size, log_time = HEADER.unpack(head)
-        payload = read_exact(stream, size)
+        word, log_time = HEADER.unpack(head)
+        payload = read_exact(stream, word & mask)
         if payload is None:
             return
+        yield word >> CHANNEL_SHIFT, log_time, payload
+
+
+def frames(stream):
+    """(log_time_ns, payload) for every frame until EOF (of any channel)."""
+    for _, log_time, payload in channel_frames(stream):
         yield log_time, payload
 
 
 def serve(host: str, port: int, name: str, backlog: int, stdin, stdout,
-          setpoint_max_hz: float | None = None) -> int:
+          setpoint_max_hz: float | None = None, topics: list[str] | None = None,
+          setpoint_topics: list[str] | None = None) -> int:
     import foxglove
     ctx = foxglove.Context()
     # Kept referenced: if the Python object is collected the SDK stops advertising it.
-    channel = foxglove.Channel(
-        schema.TOPIC, message_encoding=schema.MESSAGE_ENCODING, context=ctx,
+    channels = [foxglove.Channel(
+        t, message_encoding=schema.MESSAGE_ENCODING, context=ctx,
         schema=foxglove.Schema(name=schema.SCHEMA_NAME, encoding=schema.SCHEMA_ENCODING,
-                               data=schema.SCHEMA_TEXT.encode()))
+                               data=schema.SCHEMA_TEXT.encode())) for t in (topics or [schema.TOPIC])]
     intake = None
     kw: dict = {}
     if setpoint_max_hz is not None:
         from foxglove.websocket import Capability
 
         from bowdend.live.intake import ENCODING, SetpointIntake
-        intake = SetpointIntake(stdout, setpoint_max_hz)
+        intake = SetpointIntake(stdout, setpoint_max_hz, setpoint_topics)
         kw = {"capabilities": [Capability.ClientPublish], "supported_encodings": [ENCODING],
               "server_listener": intake}
     try:
@@ -87,11 +105,13 @@ def serve(host: str, port: int, name: str, backlog: int, stdin, stdout,
         intake.server = server
         intake.start()
     try:
-        for log_time, payload in frames(stdin):
-            if channel.has_sinks():
+        for index, log_time, payload in channel_frames(stdin):
+            channel = channels[index] if index < len(channels) else None
+            if channel is not None and channel.has_sinks():
                 channel.log(payload, log_time=log_time)
     finally:
-        channel.close()
+        for channel in channels:
+            channel.close()
         server.stop()
         if intake is not None:
             intake.stop()
@@ -106,12 +126,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backlog", type=int, default=128)
     ap.add_argument("--accept-setpoints", type=float, default=None, metavar="MAX_HZ",
                     help="accept client publishing on /bowdend/setpoint, at most MAX_HZ messages/s")
+    ap.add_argument("--topic", action="append", default=None, help="a tick channel (one per axis; default "
+                    f"{schema.TOPIC}); a frame's channel index is its place in this list")
+    ap.add_argument("--setpoint-topic", action="append", default=None,
+                    help="with --accept-setpoints: the setpoint topic of each axis, in order")
     args = ap.parse_args(argv)
+    if args.topic and len(args.topic) > MAX_CHANNELS:
+        ap.error(f"at most {MAX_CHANNELS} --topic")
     if args.accept_setpoints is not None and not args.accept_setpoints > 0:
         ap.error("--accept-setpoints must be > 0")
     child.lower_priority()
     return serve(args.host, args.port, args.name, args.backlog, sys.stdin.buffer, sys.stdout,
-                 args.accept_setpoints)
+                 args.accept_setpoints, args.topic, args.setpoint_topic)
 
 
 if __name__ == "__main__":

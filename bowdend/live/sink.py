@@ -23,6 +23,12 @@ stdout. A reader thread here moves them into a bounded deque, and the loop takes
 with :meth:`LiveSink.poll_setpoints`, which decodes them like UDP datagrams
 (``bowdend.stream.wire``), so they pass the stream's bounds like any other setpoint.
 
+Why one channel per axis: with several axes the daemon hands each axis's record to
+:meth:`LiveSink.write_axis` (axis 0 to :meth:`write`), and each goes out, decimated on its own
+grid, on that axis's channel ``/bowdend/<name>/tick`` as the log names it; a one-axis config
+keeps ``/bowdend/tick``. Foxglove setpoints then come per axis too (``/bowdend/<name>/setpoint``,
+:func:`bowdend.live.intake.topic`), each to its axis's stream.
+
 Why loopback by default: the Foxglove WebSocket protocol has no authentication, so
 anyone who can reach the port sees the rig. Another host must be asked for explicitly
 (``live.host``) and is logged as a warning.
@@ -40,7 +46,7 @@ import time
 
 from bowdend import child, events
 from bowdend.live import intake
-from bowdend.live.server import HEADER
+from bowdend.live.server import MAX_CHANNELS, header
 from bowdend.log import schema
 
 DEFAULT_HOST = "127.0.0.1"
@@ -53,6 +59,11 @@ START_TIMEOUT_S = 20.0     # the server process imports the SDK and binds
 # Setpoints read from the server process, waiting for the loop: 1/4 s at the default cap of
 # 2 per tick at 1 kHz. A loop that does not poll loses the oldest (counted), memory bounded.
 SETPOINT_QUEUE = 512
+
+
+def tick_topic(name: str, multi: bool) -> str:
+    """The live (and logged) tick channel of one axis: /bowdend/tick for a one-axis config."""
+    return f"/bowdend/{name}/tick" if multi else schema.TOPIC
 
 
 def is_loopback(host: str) -> bool:
@@ -75,11 +86,18 @@ class LiveSink:
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, rate_hz: float = 100.0,
                  *, name: str = "bowdend", accept_setpoints: bool = False,
-                 setpoint_max_hz: float = 2000.0) -> None:
+                 setpoint_max_hz: float = 2000.0, axes: list[str] | None = None) -> None:
+        """``axes``: the axis names of a config with several (one channel each); None: one axis."""
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")
         if accept_setpoints and not setpoint_max_hz > 0:
             raise ValueError("setpoint_max_hz must be > 0")
+        if axes is not None and not 0 < len(axes) <= MAX_CHANNELS:
+            raise ValueError(f"1 to {MAX_CHANNELS} axes")
+        multi = axes is not None
+        names = list(axes) if multi else ["axis0"]
+        self.topics = [tick_topic(n, multi) for n in names]
+        self.setpoint_topics = [intake.topic(n, multi) for n in names]
         self.host = host
         self.requested_port = port
         self.rate_hz = float(rate_hz)
@@ -87,7 +105,7 @@ class LiveSink:
         self.written = 0          # records offered by the loop
         self.published = 0        # records handed to the server process
         self._period_ns = round(1e9 / self.rate_hz)
-        self._next_ns: int | None = None    # deadline (t_ns) from which the next record goes out
+        self._next_ns: list[int | None] = [None] * len(names)   # per axis: when its next record goes out
         self._proc: subprocess.Popen | None = None
         self._fd: int | None = None
         self.pipe_full = 0        # frames dropped because the server process was behind
@@ -99,48 +117,60 @@ class LiveSink:
         self.setpoints_received = 0       # messages the server process forwarded
         self.setpoints_dropped = 0        # lost to a full queue (the loop did not poll)
         self.setpoints_last_malformed: str | None = None
-        self._decode_malformed = 0
+        self._decode_malformed = [0] * len(names)
         self._bad_lines = 0
         self._child_counts = dict.fromkeys(intake.COUNTERS, 0)
-        self._setpoints: collections.deque[bytes] = collections.deque()
-        self._seq = 0
+        self._setpoints: list[collections.deque[bytes]] = [collections.deque() for _ in names]
+        self._seq = [0] * len(names)
         self._reader: threading.Thread | None = None
         self._wire = None
 
     # --- loop thread ------------------------------------------------------------------
 
     def write(self, rec: schema.TickRecord) -> None:
-        """Called by the loop every tick: one record per 1/rate_hz goes to the server
-        process (a non-blocking pipe write), the rest are dropped. Never blocks."""
+        """Called by the loop every tick with axis 0's record: one record per 1/rate_hz goes
+        to the server process (a non-blocking pipe write), the rest are dropped. Never blocks."""
+        self.write_axis(0, rec)
+
+    def write_axis(self, i: int, rec: schema.TickRecord) -> None:
+        """Axis ``i``'s record, as :meth:`write` (each axis decimated on its own grid); an axis
+        this sink has no channel for is dropped. Never blocks, never raises."""
         self.written += 1
+        nexts = self._next_ns
+        if not 0 <= i < len(nexts):
+            return
         t = rec[1]
-        nxt = self._next_ns
+        nxt = nexts[i]
         if nxt is not None and t < nxt:
             return
         # on the grid of the first record; after a gap, from now (no burst to catch up)
-        self._next_ns = t + self._period_ns if nxt is None or t - nxt >= self._period_ns else nxt + self._period_ns
-        self._publish(rec)
+        nexts[i] = t + self._period_ns if nxt is None or t - nxt >= self._period_ns else nxt + self._period_ns
+        self._publish(rec, i)
 
-    def poll_setpoints(self, max_n: int = 64) -> list:
+    def poll_setpoints(self, max_n: int = 64, axis: int = 0) -> list:
         """Up to ``max_n`` Foxglove setpoints (``bowdend.stream.wire.Setpoint``) in arrival
         order. Never blocks, never raises: a message that does not decode is counted in
         :attr:`setpoints_malformed`. A message without ``"seq"`` gets this sink's own count
-        of messages taken (from 0), so a lost one shows as a gap as on the UDP stream."""
-        queue = self._setpoints
+        of messages taken (from 0, per axis), so a lost one shows as a gap as on the UDP
+        stream. ``axis``: whose topic they came on (several axes)."""
+        if not 0 <= axis < len(self._setpoints):
+            return []
+        queue = self._setpoints[axis]
         if not queue:
             return []
         wire = self._wire
         out = []
         while queue and len(out) < max_n:
             data = queue.popleft()
-            seq, self._seq = self._seq, (self._seq + 1) & 0xFFFFFFFF
+            seq = self._seq[axis]
+            self._seq[axis] = (seq + 1) & 0xFFFFFFFF
             try:
                 out.append(wire.decode(data, seq=seq))
             except ValueError as exc:           # wire.Malformed is a ValueError
-                self._decode_malformed += 1
+                self._decode_malformed[axis] += 1
                 self.setpoints_last_malformed = str(exc) or type(exc).__name__
             except Exception as exc:  # noqa: BLE001 - network input must never stop the loop
-                self._decode_malformed += 1
+                self._decode_malformed[axis] += 1
                 self.setpoints_last_malformed = f"{type(exc).__name__}: {exc}"
         return out
 
@@ -148,7 +178,16 @@ class LiveSink:
     def setpoints_malformed(self) -> int:
         """Messages that are no setpoint: not decodable by the wire rules, or over
         ``intake.MAX_MESSAGE`` bytes (refused in the server process)."""
-        return self._decode_malformed + self._child_counts["oversize"] + self._bad_lines
+        return sum(self._decode_malformed) + self._child_counts["oversize"] + self._bad_lines
+
+    def malformed_for(self, axis: int) -> int:
+        """Axis ``axis``'s share of :attr:`setpoints_malformed`: what did not decode on its
+        topic; axis 0 also carries what the server process refused before knowing the axis
+        (oversize messages, unreadable lines)."""
+        if not 0 <= axis < len(self._decode_malformed):
+            return 0
+        own = self._decode_malformed[axis]
+        return own + (self._child_counts["oversize"] + self._bad_lines if axis == 0 else 0)
 
     @property
     def setpoints_ignored(self) -> int:
@@ -162,14 +201,18 @@ class LiveSink:
 
     def _read_setpoints(self, stream) -> None:
         """Reader thread: the server process's lines until EOF (it ended)."""
-        queue = self._setpoints
+        queues = self._setpoints
         for line in iter(stream.readline, b""):
             kind, value = intake.parse_line(line)
-            if kind == "sp":
+            if kind == "spa" and value[0] >= len(queues):
+                kind = "?"                      # an axis this sink does not have
+            if kind in ("sp", "spa"):
+                axis, payload = (0, value) if kind == "sp" else value
+                queue = queues[axis]
                 if len(queue) >= SETPOINT_QUEUE:
                     queue.popleft()
                     self.setpoints_dropped += 1
-                queue.append(value)
+                queue.append(payload)
                 self.setpoints_received += 1
             elif kind == "stats":
                 self._child_counts = value
@@ -186,10 +229,16 @@ class LiveSink:
                         note="the Foxglove WebSocket protocol has no authentication: "
                              "anyone who can reach this port sees the rig")
         args = ["--host", self.host, "--port", str(self.requested_port), "--name", self.name, "--backlog", str(BACKLOG)]
+        if self.topics != [schema.TOPIC]:
+            for t in self.topics:
+                args += ["--topic", t]
         if self.accept_setpoints:
             from bowdend.stream import wire     # before the child: a missing decoder fails here
             self._wire = wire
             args += ["--accept-setpoints", repr(self.setpoint_max_hz)]
+            if self.setpoint_topics != [intake.TOPIC]:
+                for t in self.setpoint_topics:
+                    args += ["--setpoint-topic", t]
         self._proc = proc = child.spawn("bowdend.live.server", *args)
         line = child.first_line(proc, START_TIMEOUT_S) or "no answer from the server process"
         if not line.startswith("ready "):
@@ -209,7 +258,7 @@ class LiveSink:
             self._reader.start()
         log.info("live_start", host=self.host, port=self.port, rate_hz=self.rate_hz,
                  url=f"ws://{self.host}:{self.port}", pid=proc.pid,
-                 accept_setpoints=self.accept_setpoints)
+                 accept_setpoints=self.accept_setpoints, topics=self.topics)
         return self
 
     def _reap(self) -> None:
@@ -250,11 +299,11 @@ class LiveSink:
     def dropped(self) -> int:
         return self.stats()["dropped"]
 
-    def _publish(self, rec: schema.TickRecord) -> None:
+    def _publish(self, rec: schema.TickRecord, channel: int = 0) -> None:
         if self._fd is None:
             return
         payload = schema.encode(rec)
-        frame = HEADER.pack(len(payload), int(rec.t_ns) + self._clock_offset_ns) + payload
+        frame = header(len(payload), int(rec.t_ns) + self._clock_offset_ns, channel) + payload
         try:
             os.write(self._fd, frame)      # < PIPE_BUF: all of it or nothing
         except BlockingIOError:

@@ -56,9 +56,27 @@ class Prepared:
 
 
 @dataclass
+class Batch:
+    """The changes of one submission to a config of several axes: one Prepared per axis it
+    touches (``axis.NAME.KEY``, or a controller key meaning every axis), applied at one tick
+    boundary, all or none."""
+    parts: tuple[tuple[int, str, Prepared], ...]     # (axis index, axis name, its prepared change)
+
+    @property
+    def changes(self) -> tuple[Change, ...]:
+        """What the caller is told: each key as it addresses one axis (axis.NAME.KEY)."""
+        return tuple(Change(f"axis.{name}.{c.key}", c.old, c.new) for _, name, p in self.parts for c in p.changes)
+
+
+def parts_of(prepared: Prepared | Batch) -> tuple[tuple[int, str | None, Prepared], ...]:
+    """(axis index, name or None for the one axis of a one-axis config, Prepared) of a submission."""
+    return prepared.parts if isinstance(prepared, Batch) else ((0, None, prepared),)
+
+
+@dataclass
 class Pending:
     """A submitted change as the caller waits for it."""
-    prepared: Prepared
+    prepared: Prepared | Batch
     applied_tick: int | None = None
     error: str | None = None
     _done: threading.Event = field(default_factory=threading.Event)
@@ -95,6 +113,56 @@ class Pending:
         self._done.set()
 
 
+def _checked(a: Any) -> str:
+    """The key of one ``KEY=VALUE`` assignment (ConfigError for a malformed one)."""
+    if not isinstance(a, str):
+        raise ConfigError(SOURCE, "", "each change must be a string KEY=VALUE")
+    key, sep, _ = a.partition("=")
+    if not sep:
+        raise ConfigError(SOURCE, key[:60], "must look like section.key=value")
+    return key
+
+
+def _not_settable(key: str, shown: str) -> None:
+    if key not in SETTABLE:
+        raise ConfigError(SOURCE, shown[:60], "cannot change while running (restart with --set); keys that "
+                          f"can: {', '.join(sorted(SETTABLE))}")
+
+
+def route(assignments: list[str], names: list[str], multi: bool) -> dict[int, list[str]]:
+    """Which axis each ``KEY=VALUE`` changes: {axis index: [section.key=value, ...]} in the
+    order given. ``axis.NAME.section.key`` is that axis (also ``axis.axis0.…`` of a one-axis
+    config); with several axes a plain key of an inherited section (controller) is every
+    axis, and one of a section each axis has its own (reference) is refused, naming the axes:
+    which cable a reference change means must be said, never guessed."""
+    if not isinstance(assignments, list) or not assignments:
+        raise ConfigError(SOURCE, "", "nothing to set: give KEY=VALUE")
+    if len(assignments) > MAX_CHANGES:
+        raise ConfigError(SOURCE, "", f"at most {MAX_CHANGES} changes at once")
+    from bowdend.config_axes import INHERITED
+    out: dict[int, list[str]] = {}
+    for a in assignments:
+        key = _checked(a)
+        if key.startswith("axis."):
+            _, name, inner = (key.split(".", 2) + ["", ""])[:3]
+            if name not in names or not inner:
+                raise ConfigError(SOURCE, key[:60], f"expected axis.NAME.SECTION.KEY=VALUE with NAME one of "
+                                  f"{', '.join(names)}")
+            _not_settable(inner, key)
+            out.setdefault(names.index(name), []).append(inner + a[len(key):])
+            continue
+        _not_settable(key, key)
+        if not multi:
+            out.setdefault(0, []).append(a)
+        elif key.split(".")[0] in INHERITED:
+            for i in range(len(names)):
+                out.setdefault(i, []).append(a)
+        else:
+            raise ConfigError(SOURCE, key[:60], f"each axis has its own {key.split('.')[0]}: say axis.NAME.{key} "
+                              f"(NAME one of {', '.join(names)})")
+    return dict(sorted(out.items()))
+
+
 def prepare(cfg: Config, assignments: list[str], *, peak_velocity: Any = None, open_receiver: Any = None) -> Prepared:
     """Validate ``KEY=VALUE`` assignments against the running config ``cfg``.
 
@@ -107,14 +175,8 @@ def prepare(cfg: Config, assignments: list[str], *, peak_velocity: Any = None, o
     if len(assignments) > MAX_CHANGES:
         raise ConfigError(SOURCE, "", f"at most {MAX_CHANGES} changes at once")
     for a in assignments:
-        if not isinstance(a, str):
-            raise ConfigError(SOURCE, "", "each change must be a string KEY=VALUE")
-        key, sep, _ = a.partition("=")
-        if not sep:
-            raise ConfigError(SOURCE, key[:60], "must look like section.key=value")
-        if key not in SETTABLE:
-            raise ConfigError(SOURCE, key[:60], "cannot change while running (restart with --set); keys that "
-                              f"can: {', '.join(sorted(SETTABLE))}")
+        key = _checked(a)
+        _not_settable(key, key)
     new = config_mod.override(cfg, assignments)
     keys = sorted({a.partition("=")[0] for a in assignments})
     changes = tuple(Change(k, value_of(cfg, k), value_of(new, k)) for k in keys

@@ -57,6 +57,9 @@ class RunResult:
     setpoints: dict[str, Any] = field(default_factory=dict)   # a stream's counters (bowdend.runtime.inputs)
     changes: list[dict] = field(default_factory=list)         # changes made at run time: tick, key, old, new
     delay: dict[str, Any] = field(default_factory=dict)       # the preview and its estimate (Axis.delay)
+    # Several axes: one dict per axis (name, errors, estimates, delay, reference, setpoints,
+    # fault); the one-axis fields above are then the first axis's. Empty for a one-axis run.
+    axes: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def exit_code(self) -> int:
@@ -71,6 +74,8 @@ class RunResult:
         d["errors"] = self.errors.as_dict() if self.errors else None
         d["estimates"] = self.estimates._asdict() if self.estimates else None
         d["exit_code"] = self.exit_code
+        if not self.axes:
+            del d["axes"]           # a one-axis run's JSON as before
         return d
 
 

@@ -26,7 +26,7 @@ def status(d: Any) -> dict:
     if recent:   # one percentile call: status runs in the loop's sleep, keep it short
         p50, p99 = (float(x) for x in np.percentile(steps, [50, 99]))
     est = Backlash(*d.axis.estimates())
-    return {
+    st = {
         "state": d.phase.name.lower(),
         "uptime_s": (d.clock() - d.started_ns) / 1e9 if d.started_ns else 0.0,
         "ticks": r.ticks, "running_ticks": r.running_ticks, "missed": d.ticker.missed,
@@ -40,6 +40,31 @@ def status(d: Any) -> dict:
         "reference": d.axis.live_cfg.reference.kind, "setpoints": d.inputs.counts(),
         "changes": list(d.inputs.events[-20:]), "delay": d.axis.delay(),
     }
+    if d.cfg.multi:
+        # every axis; the keys above that are one axis's (m, c_r, c_l, rmse_10s, reference,
+        # setpoints, delay) stay the first axis's, for readers of a one-axis status
+        st["fault_axis"] = r.fault_axis
+        st["axes"] = [axis_status(d, i, ax) for i, ax in enumerate(d.axes)]
+    return st
+
+
+def axis_status(d: Any, i: int, ax: Any) -> dict:
+    """One axis of a status of several: what `bowdend status` shows per cable."""
+    est = Backlash(*ax.estimates())
+    r = d.result
+    return {"name": ax.name, "rmse_10s": ax.rmse_10s(), "m": est.m, "c_r": est.c_r, "c_l": est.c_l,
+            "delay": ax.delay(), "reference": ax.live_cfg.reference.kind, "setpoints": d.inputs.counts(i),
+            "fault": r.fault if r.fault_axis == ax.name else None}
+
+
+def axis_result(d: Any, i: int, ax: Any) -> dict:
+    """One axis of a result of several: its errors, estimates, preview, reference, setpoints."""
+    kind = ax.live_cfg.reference.kind
+    e = ax.stats.summary()
+    return {"name": ax.name, "errors": e.as_dict() if e is not None else None,
+            "estimates": Backlash(*ax.estimates())._asdict(), "delay": ax.delay(), "reference": kind,
+            "setpoints": d.inputs.counts(i) if kind == "stream" or d.inputs.receivers[i] else {},
+            "fault": d.result.fault if d.result.fault_axis == ax.name else None}
 
 
 def finish(d: Any) -> None:
@@ -49,6 +74,8 @@ def finish(d: Any) -> None:
     r.reference = d.axis.live_cfg.reference.kind
     r.setpoints = d.inputs.counts() if r.reference == "stream" or d.inputs.receiver else {}
     r.changes = list(d.inputs.events)
+    if d.cfg.multi:
+        r.axes = [axis_result(d, i, ax) for i, ax in enumerate(d.axes)]
     d.inputs.close()
     r.errors = d.axis.stats.summary()
     r.estimates = Backlash(*d.axis.estimates())

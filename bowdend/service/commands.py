@@ -17,11 +17,25 @@ from bowdend.errors import DaemonError, UsageError
 from bowdend.service.pidfile import holder, pid_path
 from bowdend.service.paths import EXIT_OK, EXIT_FAULT, _not_running, socket_path
 from bowdend.service.start import cmd_start
-from bowdend.textfmt import delay_line
+from bowdend.textfmt import counters, delay_line, estimate_cells, preview_cell, table
 from bowdend.textfmt import number as _fmt
 
 
+def axes_lines(axes: list[dict]) -> list[str]:
+    """The per-axis part of a status of several axes: one table row per axis (the faulting
+    one marked), then each stream axis's counters."""
+    rows = [[str(a.get("name")), _fmt(a.get("rmse_10s"), ".3e"), *estimate_cells(a), preview_cell(a.get("delay")),
+             str(a.get("reference") or ""), "FAULT" if a.get("fault") else ""] for a in axes]
+    lines = [f"axes             {len(axes)} (RMSE of the last 10 s and estimates in rad)",
+             *table(["axis", "RMSE 10 s", "m", "c_r", "c_l", "preview", "reference", ""], rows)]
+    for a in axes:
+        if a.get("setpoints"):
+            lines.append(f"setpoints        {a.get('name')}: {counters(a['setpoints'])}")
+    return lines
 
+
+def _change_key(c: dict) -> str:
+    return f"axis.{c['axis']}.{c.get('key')}" if c.get("axis") else str(c.get("key"))
 
 
 def format_status(reply: dict) -> str:
@@ -33,20 +47,25 @@ def format_status(reply: dict) -> str:
             f"state            faulted (pid {reply.get('pid')}, session {st.get('session')}, "
             f"up {_fmt(st.get('uptime_s'), '.1f', ' s')})",
             f"fault            {st.get('fault')}",
+            *([f"faulted axis     {st['fault_axis']} (every axis stopped)"] if st.get("fault_axis") else []),
             f"drive idle       {'yes' if st.get('drive_idle') else 'NO'}",
             f"log              {st.get('log') or '(none)'} (closed)",
             "next             bowdend reconnect (a new session: bus, drive, log) or bowdend stop",
         ])
+    axes = st.get("axes") if isinstance(st.get("axes"), list) else None
+    per_axis = axes_lines(axes) if axes else [
+        f"estimates        m={_fmt(st.get('m'), '.4f')} c_r={_fmt(st.get('c_r'), '+.4f')} "
+        f"c_l={_fmt(st.get('c_l'), '+.4f')} rad",
+        *filter(None, [delay_line(st.get("delay"))]),
+        f"RMSE last 10 s   {_fmt(st.get('rmse_10s'), '.3e', ' rad')}",
+    ]
     lines = [
         f"state            {st.get('state')} (pid {reply.get('pid')}, up {_fmt(st.get('uptime_s'), '.1f', ' s')}"
         + (f", session {st['session']}" if st.get("session", 1) != 1 else "") + ")",
         f"ticks            {st.get('ticks')} ({st.get('running_ticks')} tracking), "
         f"missed deadlines {st.get('missed')}",
         f"step_ns          p50 {_fmt(st.get('step_ns_p50'), '.0f')}, p99 {_fmt(st.get('step_ns_p99'), '.0f')}",
-        f"estimates        m={_fmt(st.get('m'), '.4f')} c_r={_fmt(st.get('c_r'), '+.4f')} "
-        f"c_l={_fmt(st.get('c_l'), '+.4f')} rad",
-        *filter(None, [delay_line(st.get("delay"))]),
-        f"RMSE last 10 s   {_fmt(st.get('rmse_10s'), '.3e', ' rad')}",
+        *per_axis,
         f"faults           {st.get('fault') or 'none'}",
         f"log              {st.get('log') or '(none)'}",
     ]
@@ -54,12 +73,12 @@ def format_status(reply: dict) -> str:
         lines.append(f"realtime refused {'; '.join(st['realtime_refused'])}")
     if st.get("malformed") or st.get("unknown_frames"):
         lines.append(f"frames skipped   malformed {st.get('malformed')}, unknown ids {st.get('unknown_frames')}")
-    if st.get("reference"):
+    if st.get("reference") and not axes:
         lines.append(f"reference        {st['reference']}")
-    if st.get("setpoints"):
+    if st.get("setpoints") and not axes:
         lines.append("setpoints        " + ", ".join(f"{k} {v}" for k, v in st["setpoints"].items()))
     for c in st.get("changes") or []:
-        lines.append(f"changed          tick {c.get('tick')}: {c.get('key')} {c.get('old')!r} -> {c.get('new')!r}")
+        lines.append(f"changed          tick {c.get('tick')}: {_change_key(c)} {c.get('old')!r} -> {c.get('new')!r}")
     return "\n".join(lines)
 
 
@@ -158,7 +177,8 @@ def absolute_paths(assignments: list[str], cwd: Path | None = None) -> list[str]
         key, sep, raw = a.partition("=")
         if not sep:
             raise UsageError(f"expected KEY=VALUE, got {a[:60]!r}")
-        if key.strip() in CWD_PATH_KEYS:
+        k = key.strip()
+        if k in CWD_PATH_KEYS or (k.startswith("axis.") and k.split(".", 2)[-1] in CWD_PATH_KEYS):
             from bowdend import yamlsafe
             try:
                 value = yamlsafe.load(raw)
@@ -201,8 +221,9 @@ def add_parser(subparsers: argparse._SubParsersAction, sock_help: str = "control
     """The ``set`` sub-command (register adds it beside stop)."""
     p = subparsers.add_parser("set", help="change whitelisted config keys of the running service at a tick "
                                           "boundary (exit 0 applied, 2 refused: nothing changed)")
-    p.add_argument("changes", nargs="+", metavar="KEY=VALUE", help="e.g. reference.amplitude=0.1; a relative "
-                   "reference.path is taken from the current directory")
+    p.add_argument("changes", nargs="+", metavar="KEY=VALUE", help="e.g. reference.amplitude=0.1; with several "
+                   "axes axis.NAME.reference.amplitude=0.1 (a controller key without axis.NAME: every axis); a "
+                   "relative reference.path is taken from the current directory")
     p.add_argument("--socket", help=sock_help)
     p.add_argument("--json", action="store_true", help="the reply as JSON")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the change to take effect")

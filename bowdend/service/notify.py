@@ -109,6 +109,13 @@ def status_line(st: Mapping[str, Any]) -> str:
     """One line for ``STATUS=`` (what ``systemctl status`` prints under the unit)."""
     if st.get("fault"):
         return f"{st.get('state')}: FAULT {st['fault']}"
+    axes = st.get("axes")
+    if isinstance(axes, list) and axes:     # several axes: the worst of the last 10 s, named
+        known = [a for a in axes if a.get("rmse_10s") is not None]
+        worst = max(known, key=lambda a: a["rmse_10s"]) if known else axes[0]
+        return (f"{st.get('state')} {_f(st.get('uptime_s'), '.0f')} s, ticks {st.get('ticks')}, "
+                f"missed {st.get('missed')}, {len(axes)} axes, worst rmse(10 s) "
+                f"{_f(worst.get('rmse_10s'), '.2e')} rad ({worst.get('name')})")
     return (f"{st.get('state')} {_f(st.get('uptime_s'), '.0f')} s, ticks {st.get('ticks')}, "
             f"missed {st.get('missed')}, rmse(10 s) {_f(st.get('rmse_10s'), '.2e')} rad, "
             f"m={_f(st.get('m'), '.3f')} c_r={_f(st.get('c_r'), '+.4f')} c_l={_f(st.get('c_l'), '+.4f')}")

@@ -14,7 +14,7 @@ from typing import Callable
 
 from bowdend.service.control_socket import NotRunning, request
 from bowdend.errors import DaemonError
-from bowdend.textfmt import delay_line
+from bowdend.textfmt import delay_line, estimate_cells, preview_cell
 from bowdend.textfmt import number as _f
 
 DEFAULT_INTERVAL_S = 0.25
@@ -41,12 +41,19 @@ def render(reply: dict | None, *, error: str | None = None, source: str = ""):
     missed = st.get("missed")
     table.add_row("missed deadlines", f"[{'red' if missed else 'green'}]{missed}[/]")
     table.add_row("step_ns", f"p50 {_f(st.get('step_ns_p50'), '.0f')}  p99 {_f(st.get('step_ns_p99'), '.0f')}")
-    table.add_row("estimates", f"m={_f(st.get('m'), '.4f')}  c_r={_f(st.get('c_r'), '+.4f')}  "
-                               f"c_l={_f(st.get('c_l'), '+.4f')} rad")
-    line = delay_line(st.get("delay"))
-    if line is not None:
-        table.add_row("preview", line.split(None, 1)[1])
-    table.add_row("RMSE last 10 s", _f(st.get("rmse_10s"), ".3e", " rad"))
+    axes = st.get("axes") if isinstance(st.get("axes"), list) else None
+    if axes:
+        for a in axes:          # one row per axis: the faulting one in red
+            cells = "  ".join([f"RMSE 10 s {_f(a.get('rmse_10s'), '.3e')}", "m={}  c_r={}  c_l={}".format(
+                *estimate_cells(a)), preview_cell(a.get("delay")), str(a.get("reference") or "")])
+            table.add_row(f"axis {a.get('name')}", f"[red]{cells}  FAULT[/]" if a.get("fault") else cells)
+    else:
+        table.add_row("estimates", f"m={_f(st.get('m'), '.4f')}  c_r={_f(st.get('c_r'), '+.4f')}  "
+                                   f"c_l={_f(st.get('c_l'), '+.4f')} rad")
+        line = delay_line(st.get("delay"))
+        if line is not None:
+            table.add_row("preview", line.split(None, 1)[1])
+        table.add_row("RMSE last 10 s", _f(st.get("rmse_10s"), ".3e", " rad"))
     table.add_row("faults", f"[red]{st['fault']}[/]" if st.get("fault") else "none")
     if error:
         table.add_row("poll", f"[red]{error}[/]")
