@@ -22,15 +22,11 @@ from bowdend.textfmt import number as _fmt
 
 
 def axes_lines(axes: list[dict]) -> list[str]:
-    """The per-axis part of a status of several axes: one table row per axis (the faulting
-    one marked), then each stream axis's counters."""
+    """The per-axis table of a status of several axes: one row per axis (the faulting one marked)."""
     rows = [[str(a.get("name")), _fmt(a.get("rmse_10s"), ".3e"), *estimate_cells(a), preview_cell(a.get("delay")),
              str(a.get("reference") or ""), "FAULT" if a.get("fault") else ""] for a in axes]
     lines = [f"axes             {len(axes)} (RMSE of the last 10 s and estimates in rad)",
              *table(["axis", "RMSE 10 s", "m", "c_r", "c_l", "preview", "reference", ""], rows)]
-    for a in axes:
-        if a.get("setpoints"):
-            lines.append(f"setpoints        {a.get('name')}: {counters(a['setpoints'])}")
     return lines
 
 
@@ -77,6 +73,9 @@ def format_status(reply: dict) -> str:
         lines.append(f"reference        {st['reference']}")
     if st.get("setpoints") and not axes:
         lines.append("setpoints        " + ", ".join(f"{k} {v}" for k, v in st["setpoints"].items()))
+    for a in axes or []:
+        if a.get("setpoints"):
+            lines.append(f"setpoints        {a.get('name')}: {counters(a['setpoints'])}")
     for c in st.get("changes") or []:
         lines.append(f"changed          tick {c.get('tick')}: {_change_key(c)} {c.get('old')!r} -> {c.get('new')!r}")
     return "\n".join(lines)
