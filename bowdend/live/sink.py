@@ -145,7 +145,10 @@ class LiveSink:
             return
         # on the grid of the first record; after a gap, from now (no burst to catch up)
         nexts[i] = t + self._period_ns if nxt is None or t - nxt >= self._period_ns else nxt + self._period_ns
-        self._publish(rec, i)
+        if i:
+            self._publish(rec, i)
+        else:
+            self._publish(rec)
 
     def poll_setpoints(self, max_n: int = 64, axis: int = 0) -> list:
         """Up to ``max_n`` Foxglove setpoints (``bowdend.stream.wire.Setpoint``) in arrival
