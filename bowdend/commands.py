@@ -87,7 +87,8 @@ def summary_of_axes(result) -> list[str]:
     for c in result.changes or []:
         lines.append(f"changed          tick {c['tick']}: {change_key(c)} {c['old']!r} -> {c['new']!r}")
     if result.fault:
-        who = f" (axis {result.fault_axis}; every axis stopped)" if result.fault_axis else ""
+        who = "" if not result.fault_axis else " (every axis stopped)" if result.fault.startswith(
+            f"axis {result.fault_axis}:") else f" (axis {result.fault_axis}; every axis stopped)"
         lines.append(f"FAULT            {result.fault}{who}")
     else:
         lines.append(f"stopped          {result.stop_reason}")

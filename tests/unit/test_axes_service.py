@@ -155,8 +155,7 @@ def test_summary_of_two_axes_has_a_row_each_and_names_the_faulting_one():
         "log              (none)",
         "setpoints        knee: received 5",
         "changed          tick 7: axis.knee.reference.amplitude 0.3 -> 0.1",
-        "FAULT            axis knee: joint position 0.5000 rad outside safety.joint_limits (axis knee; every "
-        "axis stopped)",
+        "FAULT            axis knee: joint position 0.5000 rad outside safety.joint_limits (every axis stopped)",
     ]
     d = r.as_dict()
     assert [a["name"] for a in d["axes"]] == ["hip", "knee"] and d["fault_axis"] == "knee"
