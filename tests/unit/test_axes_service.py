@@ -277,3 +277,31 @@ def test_a_layout_of_several_axes_plots_every_axis_channel(names):
 def test_the_committed_layout_of_the_issues_example_is_the_built_one():
     assert layout.text(layout.build(["hip", "knee"])) == \
         (REPO / "config" / "foxglove-layout-hip-knee.json").read_text(encoding="utf-8")
+
+
+class FoxSink:
+    """A live sink accepting setpoints: per axis, what a Foxglove client published on its topic."""
+    accept_setpoints = True
+
+    def __init__(self, per_axis: dict[int, list]) -> None:
+        self.per_axis = per_axis
+
+    def poll_setpoints(self, n, axis=0):
+        q = self.per_axis.get(axis, [])
+        out, self.per_axis[axis] = q[:n], q[n:]
+        return out
+
+    def malformed_for(self, axis):
+        return 10 + axis
+
+
+def test_foxglove_setpoints_of_each_axis_go_to_that_axis_pending(tmp_path):
+    cfg = two(tmp_path)
+    axes = [SimpleNamespace(live_cfg=a.cfg, peak_velocity=0.5, pending=[], source=None) for a in cfg.axes]
+    inputs = Inputs(cfg, axes, [FoxSink({0: ["h1"], 1: ["k1", "k2"]})], None)
+    inputs.take_setpoints(False, 1, spin=True)         # before RUNNING: counted, not played
+    assert inputs.before_running == [1, 2] and axes[0].pending == axes[1].pending == []
+    inputs.setpoint_sinks[0].per_axis = {1: ["k3"]}
+    inputs.take_setpoints(True, 2, spin=True)
+    assert axes[0].pending == [] and axes[1].pending == [("k3", 1)]      # source 1: the live view
+    assert inputs.counts(1) == {"foxglove_malformed": 11, "before_running": 2}
