@@ -74,8 +74,9 @@ def summary_of_axes(result) -> list[str]:
         f"ticks            {result.ticks} ({result.running_ticks} tracking), missed deadlines {result.missed}",
         f"axes             {len(result.axes)} (errors and peak in rad, estimates in rad)",
         *table(["axis", "RMSE", "last half", "peak", "m", "c_r", "c_l", "preview", "reference", ""], rows),
+        # the loop counts a prepared step per axis and tick
         f"step_ns          p50 {result.step_ns_p50:.0f}, p99 {result.step_ns_p99:.0f} "
-        f"({result.prepared_ticks} of {result.running_ticks} tracking ticks prepared in the spin)",
+        f"({result.prepared_ticks} of {result.running_ticks * len(result.axes)} axis steps prepared in the spin)",
         f"drive idle       {'yes' if result.drive_idle else 'NO'}",
         f"log              {result.log_path or '(none)'}",
     ]

@@ -22,7 +22,10 @@ request                             reply
                                     log, realtime_refused, …, ``session``), at most 0.1 s
                                     old; ``state`` is ``initializing`` before the loop
                                     exists, ``faulted`` while the service holds after a
-                                    session's fault (then also ``drive_idle``)
+                                    session's fault (then also ``drive_idle``); several
+                                    axes: also ``axes`` (one entry per axis: name,
+                                    rmse_10s, m, c_r, c_l, delay, reference, setpoints,
+                                    fault) and ``fault_axis``
 ``{"cmd": "stop", "reason": "…"}``  sent only once the loop has ended (drive idle or its
                                     timeout, log closed): ``{"ok": true, "pid": N,
                                     "result": {…}}`` — the ``RunResult`` as in ``bowdend run

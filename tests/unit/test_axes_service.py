@@ -150,7 +150,7 @@ def test_summary_of_two_axes_has_a_row_each_and_names_the_faulting_one():
         "  axis  RMSE       last half  peak       m       c_r      c_l      preview       reference",
         "  hip   1.000e-03  5.000e-04  2.000e-03  1.0000  +0.0500  -0.0400  12.5 ms auto  sine",
         "  knee  2.000e-02  1.000e-02  4.000e-02  1.0000  +0.0500  -0.0400  12.5 ms auto  sine       FAULT",
-        "step_ns          p50 40000, p99 90000 (0 of 2900 tracking ticks prepared in the spin)",
+        "step_ns          p50 40000, p99 90000 (0 of 5800 axis steps prepared in the spin)",
         "drive idle       yes",
         "log              (none)",
         "setpoints        knee: received 5",
