@@ -305,3 +305,28 @@ def test_foxglove_setpoints_of_each_axis_go_to_that_axis_pending(tmp_path):
     inputs.take_setpoints(True, 2, spin=True)
     assert axes[0].pending == [] and axes[1].pending == [("k3", 1)]      # source 1: the live view
     assert inputs.counts(1) == {"foxglove_malformed": 11, "before_running": 2}
+
+
+def test_an_axis_made_a_stream_at_run_time_gets_its_own_socket(tmp_path):
+    import socket
+
+    from tests.support.net import free_udp_port
+    port = free_udp_port()
+    cfg = config.override(two(tmp_path), [f"axis.knee.reference.port={port}"])     # its port, from the start
+    axes = [Axis(a.cfg, a.name, TickClock(), 1_000_000) for a in cfg.axes]
+    inputs = Inputs(cfg, axes, [], SimpleNamespace(info=lambda *a, **k: None))
+    try:
+        inputs.submit(["axis.knee.reference.kind=stream"], stopping=False)
+        inputs.apply_changes(3, 3, 0.0, False, None)
+        assert inputs.receivers[0] is None and inputs.receivers[1].port == port
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.sendto(b'{"seq": 0, "position": 0.01}', ("127.0.0.1", port))
+        tx.close()
+        for tick in range(4, 200):
+            inputs.take_setpoints(True, tick, spin=True)
+            if axes[1].pending:
+                break
+        assert axes[0].pending == [] and [(sp.position, src) for sp, src in axes[1].pending] == [(0.01, 0)]
+        assert inputs.counts(1)["received"] == 1 and inputs.counts(0) == {}
+    finally:
+        inputs.close()
