@@ -68,13 +68,16 @@ def _parse(text: str, source: str) -> Config:
     if "axes" not in data:
         cfg = _parse_one(data, source, text)
         return dataclasses.replace(cfg, axes=(AxisConfig(SINGLE, cfg),))
-    axes = parse_axes(data, source, lambda mapping, own_text: _parse_one(mapping, source, own_text))
+    axes = parse_axes(data, source, lambda mapping, own_text: _parse_one(mapping, source, own_text, True))
     _check_axes(axes, source)
     return dataclasses.replace(axes[0].cfg, text=text, axes=tuple(axes), multi=True)
 
 
 def _check_axes(axes: list[AxisConfig], source: str) -> None:
     """What one axis alone cannot say: a stream port or a live view taken twice."""
+    if axes[0].cfg.live.accept_setpoints and not any(ax.cfg.reference.kind == "stream" for ax in axes):
+        raise ConfigError(source, "live.accept_setpoints", "needs an axis with reference.kind stream (Foxglove "
+                          "setpoints go to that axis through the stream's bounds)")
     ports: dict[tuple[str, int], str] = {}
     for i, ax in enumerate(axes):
         r = ax.cfg.reference
@@ -85,7 +88,7 @@ def _check_axes(axes: list[AxisConfig], source: str) -> None:
                                   f"{r.host}:{r.port} is axis {other}'s stream already: each axis needs its own port")
 
 
-def _parse_one(data: dict, source: str, text: str) -> Config:
+def _parse_one(data: dict, source: str, text: str, in_axes: bool = False) -> Config:
     """One axis's mapping (the one-axis form of a file) → its Config, every check run."""
     if "axes" in data:
         raise ConfigError(source, "axes", "an axis cannot hold axes")
@@ -101,7 +104,7 @@ def _parse_one(data: dict, source: str, text: str) -> Config:
         key = next(iter(tension.extra))
         raise ConfigError(source, f"tension.{key}", "unknown key (set tension.protocol to use a tension sensor)")
     cfg = dataclasses.replace(cfg, motor=motor, joint=joint, tension=tension, source=source, text=text)
-    _cross_checks(cfg, source)
+    _cross_checks(cfg, source, in_axes)
     return cfg
 
 

@@ -54,7 +54,8 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
         raise ConfigError(file, prefix, str(exc)) from None
 
 
-def _cross_checks(cfg: Config, file: str) -> None:
+def _cross_checks(cfg: Config, file: str, in_axes: bool = False) -> None:
+    """``in_axes``: ``cfg`` is one axis of several (what holds for the loop is checked across them)."""
     for key, mapping in (("can", cfg.can), ("joint.can", cfg.joint.can)):
         if mapping is not None:
             _check_interface(mapping, file, key)
@@ -80,7 +81,7 @@ def _cross_checks(cfg: Config, file: str) -> None:
                               f"not {cfg.controller.mode!r}")
     if cfg.tension.newton_per_unit == 0.0:
         raise ConfigError(file, "tension.newton_per_unit", "must not be 0")
-    _reference_checks(cfg, file)
+    _reference_checks(cfg, file, in_axes)
     if cfg.sim.plant:
         from bowdend.drivers.sim.plant import params_from_mapping
         try:
@@ -89,7 +90,7 @@ def _cross_checks(cfg: Config, file: str) -> None:
             raise ConfigError(file, "sim.plant", str(exc)) from None
 
 
-def _reference_checks(cfg: Config, file: str) -> None:
+def _reference_checks(cfg: Config, file: str, in_axes: bool = False) -> None:
     """What one key cannot say of the reference: a file needs its path, a stream that listens
     beyond loopback needs the senders it trusts (the wire has no authentication)."""
     r = cfg.reference
@@ -108,7 +109,7 @@ def _reference_checks(cfg: Config, file: str) -> None:
         if not host.is_loopback and not r.allow:
             raise ConfigError(file, "reference.allow", f"required when reference.host ({r.host}) is not loopback: "
                               "the sender addresses to accept (the setpoint wire has no authentication)")
-    if cfg.live.accept_setpoints and r.kind != "stream":
+    if cfg.live.accept_setpoints and r.kind != "stream" and not in_axes:
         raise ConfigError(file, "live.accept_setpoints", "needs reference.kind stream (Foxglove setpoints go "
                           "through the stream's bounds)")
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import warnings
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,8 @@ from bowdend.errors import ConfigError
 from bowdend.log import schema
 from bowdend.log.mcaprecords import MAGIC
 from bowdend.log.reader import read_ticks
+
+AXIS_TICK = re.compile(r"/bowdend/[A-Za-z][A-Za-z0-9_-]{0,31}/tick")   # an axis's ticks in a log of several
 
 __all__ = ["load", "check_at_start", "resolve"]
 
@@ -137,15 +140,15 @@ def _read(path: Path, topic: str, field: str) -> tuple[list[float], list[float],
 
 def _read_mcap(path: Path, topic: str, field: str) -> tuple[list[float], list[float], list[float] | None,
                                                              list[int], str]:
-    if topic == schema.TOPIC:
+    if topic == schema.TOPIC or AXIS_TICK.fullmatch(topic):     # a one-axis log's ticks, or one axis's
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")         # a cut log: the ticks recovered are the trajectory
             try:
-                table = read_ticks(path, validate_crc=True, threads=0)
+                table = read_ticks(path, validate_crc=True, threads=0, topic=topic)
             except (ValueError, OSError) as exc:
                 raise _Bad(f"not a readable MCAP log ({str(exc).removeprefix(f'{path}: ')})") from None
         if table.has_tick_channel:
-            return _from_ticks(table, field)
+            return _from_ticks(table, field, topic)
         cut = " (the file is cut or damaged)" if table.truncated or table.damage else ""
         raise _Bad(f"no channel {topic}{_found(table.topics)}{cut}")
     return _from_json(path, topic, field)
@@ -156,9 +159,10 @@ def _found(topics: dict[str, str]) -> str:
     return f"; its channels: {listed}" if listed else "; it has no channels"
 
 
-def _from_ticks(table: Any, field: str) -> tuple[list[float], list[float], list[float] | None, list[int], str]:
+def _from_ticks(table: Any, field: str, topic: str = schema.TOPIC
+                ) -> tuple[list[float], list[float], list[float] | None, list[int], str]:
     if field not in _TICK_FIELDS:
-        raise _Bad(f"reference.field {field!r} is not a position of {schema.TOPIC}: one of "
+        raise _Bad(f"reference.field {field!r} is not a position of {topic}: one of "
                    f"{', '.join(_TICK_FIELDS)}")
     pos = np.asarray(table[field], dtype=float)
     vel_name = _TICK_FIELDS[field]
@@ -168,7 +172,7 @@ def _from_ticks(table: Any, field: str) -> tuple[list[float], list[float], list[
         keep &= np.isfinite(vel)
     n = int(keep.sum())
     if n < 2:
-        raise _Bad(f"{n} tick{'' if n == 1 else 's'} of {schema.TOPIC} in the RUNNING phase with a finite {field}"
+        raise _Bad(f"{n} tick{'' if n == 1 else 's'} of {topic} in the RUNNING phase with a finite {field}"
                    f" (of {len(pos)}): at least 2 needed")
     if n > MAX_ROWS:
         raise _Bad(f"{n} RUNNING ticks: more than {MAX_ROWS}")

@@ -46,27 +46,6 @@ PLANTS = {"hip": (1.0, 0.10), "knee": (0.8, 0.14)}
 MODES = {"hip": "adaptive", "knee": "none"}
 
 
-def _per_axis_metadata(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The daemon of main at 578d6c8 hands the writer each axis's whole metadata record as a
-    list (marked TEMP there); the writer takes {name: per-axis keys} and the run's keys plus
-    ``axes`` in the main record (spec "Metadata", runtime.result.log_metadata_axes). Once the
-    daemon passes that, this wrapper passes it through unchanged."""
-    from bowdend.log.metadata import AXIS_KEYS
-    from bowdend.runtime import daemon
-    real = daemon.open_writer
-
-    def open_writer(cfg, path, metadata, retention_glob, *args, axes=None, multi=False, axis_metadata=None, **kw):
-        if isinstance(axis_metadata, list):
-            axis_metadata = {a.name: {k: v for k, v in m.items() if k in AXIS_KEYS}
-                             for a, m in zip(axes, axis_metadata)}
-            metadata = {k: v for k, v in metadata.items() if k not in AXIS_KEYS}
-            metadata["axes"] = json.dumps([a.name for a in axes])
-        return real(cfg, path, metadata, retention_glob, *args, axes=axes, multi=multi,
-                    axis_metadata=axis_metadata, **kw)
-
-    monkeypatch.setattr(daemon, "open_writer", open_writer)
-
-
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
     """(two-axis log, one-axis log, folder) from real runs of the daemon."""
@@ -74,7 +53,6 @@ def logs(tmp_path_factory):
     d = tmp_path_factory.mktemp("axes")
     mp = pytest.MonkeyPatch()
     try:
-        _per_axis_metadata(mp)
         ch = f"t19-{os.getpid()}-{next(_ids)}"
         cfg = config.parse(TWO.format(ch=ch), "two.yaml")
         result = runner.run(cfg, duration=3.0, log_path=d / "two.mcap")
@@ -310,7 +288,6 @@ def streamed(tmp_path_factory):
     sender = threading.Thread(target=send, daemon=True)
     mp = pytest.MonkeyPatch()
     try:
-        _per_axis_metadata(mp)
         sender.start()
         result = runner.run(cfg, duration=2.5, log_path=d / "run.mcap")
     finally:
