@@ -302,6 +302,7 @@ class McapSink:
 
     def _write_routed(self, item: tuple) -> None:
         """A record of axis ``item[3]`` (:func:`routed`) to that axis's channel of its class."""
+        rec: Any
         rec, k = (item[2], item[3]) if len(item) == 4 else (None, None)
         if k == 0:
             self.write_iter((rec,))
