@@ -21,4 +21,4 @@ axes:
     joint: {protocol: cia406, node_id: 6}
     reference: {kind: triangle, amplitude: 0.3, frequency: 0.25}
     sim:
-      plant: {c_r: 0.06, c_l: -0.03, m: 0.9, drive_tau: 0.006}
+      plant: {c_r90: 0.07, c_l90: -0.03, m90: 0.9, drive_tau: 0.006}   # the hip: the default plant
