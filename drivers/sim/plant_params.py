@@ -236,7 +236,15 @@ def params_from_mapping(d: dict | None) -> PlantParams:
             kwargs[key] = _bend_from(value)
         else:
             kwargs[key] = _number(key, value)
+    kind = kwargs.get("kind", PlantParams.kind)
+    ideal_only = sorted(k for k in kwargs if k in _IDEAL_ONLY)
+    if kind != "ideal" and ideal_only:   # silently ignored, they would simulate another plant than asked
+        raise ValueError(f"{ideal_only[0]} is a key of kind ideal; the {kind} plant's are m90, c_r90, c_l90 "
+                         f"(or set kind: ideal)")
     return PlantParams(**kwargs)
+
+
+_IDEAL_ONLY = frozenset({"m", "c_r", "c_l"})
 
 
 def _number(key: str, value: object) -> float:

@@ -501,3 +501,11 @@ def test_step_cost_report():
         results[name] = best / len(cmds) * 1e6
     print("\nplant.step cost, dt = 1 ms: " + ", ".join(
         f"{k} {v:.2f} us/step" for k, v in results.items()))
+
+
+@pytest.mark.parametrize("key", ["m", "c_r", "c_l"])
+def test_an_ideal_plants_key_on_the_bowden_plant_is_refused_not_ignored(key):
+    # c_r on the bowden plant was silently ignored: the rig simulated another gap than asked
+    with pytest.raises(ValueError, match=f"{key} is a key of kind ideal"):
+        params_from_mapping({key: 0.05})
+    assert getattr(params_from_mapping({"kind": "ideal", key: 0.05}), key) == 0.05
