@@ -127,3 +127,21 @@ def test_one_axis_config_keeps_one_bus_and_its_channel_names():
     cfg = config.override(cfg, ["log.path=null", f"can.channel=multi-one-{next(_n)}"])
     d, r, rig = run_with_rigs(cfg, 0.5)
     assert r.fault is None and len(d.buses.ios) == 1 and not math.isnan(r.step_ns_p50)
+
+
+def test_a_file_reference_on_one_axis_ends_the_run_when_it_ends(tmp_path):
+    csv = tmp_path / "knee.csv"
+    csv.write_text("t,position\n" + "".join(f"{t / 100:.2f},{0.15 * math.sin(math.pi * t / 100):.6f}\n"
+                                             for t in range(0, 151)))
+    extra = {1: f"    reference: {{kind: file, path: {csv}, hold_s: 0.2}}"}
+    text = axes_yaml(2, extra=extra).replace(
+        "    reference: {kind: triangle, amplitude: 0.15, frequency: 0.55}\n    reference: {kind: file",
+        "    reference: {kind: file")
+    cfg = config.parse(text, "<test>")
+    assert [a.cfg.reference.kind for a in cfg.axes] == ["sine", "file"]
+    d, r, rig = run_with_rigs(cfg, 10.0)
+    assert r.fault is None and r.drive_idle
+    assert r.stop_reason.startswith("reference ended")
+    # the file's 1.5 s and the 0.2 s hold, on the tick grid: not the 10 s of --duration
+    assert 1.6 <= r.running_ticks / 1000 <= 1.9, r.running_ticks
+    assert d.axes[1].stats.summary().rmse < 0.02 and d.axes[0].stats.summary().rmse < 0.02
