@@ -57,6 +57,8 @@ class Buses:
             self.outs.append([])
             self.jouts.append([])
             self.syncs.append([sync] if sync_needed[key] or (want and key in encoders) else [])
+        # per bus: (its FrameIO, the motors' frames, the encoders' frames, its SYNC)
+        self._plan = list(zip(self.ios, self.outs, self.jouts, self.syncs))
         for ax in axes:
             mk, jk = ax.bus_keys
             ax.tx, ax.jtx, ax.motor_bus = self.outs[index[mk]], self.jouts[index[jk]], self.bus_of[mk]
@@ -74,10 +76,14 @@ class Buses:
 
     def send(self) -> None:
         """This tick's frames, bus by bus, every axis's back to back, each bus's SYNC last."""
-        for io, out, jout, sync in zip(self.ios, self.outs, self.jouts, self.syncs):
-            io.send(out + jout + sync)
+        for io, out, jout, sync in self._plan:
+            if jout:
+                out += jout
+                jout.clear()
+            if sync:
+                out += sync
+            io.send(out)
             out.clear()
-            jout.clear()
 
     def clear(self) -> None:
         """Drop the motor frames the axes put out this tick (a command the last guard refused)."""

@@ -38,12 +38,16 @@ class Inputs:
             self.close()
             raise
         self.setpoint_sinks = [s for s in sinks if getattr(s, "accept_setpoints", False)]
+        self._taking = self._any_input()     # whether a tick has setpoints to look for at all
         self.before_running = [0] * len(axes)   # setpoints that came while not RUNNING (not played)
         self._spun = -1                  # the tick whose setpoints the spin took
         self.changes: collections.deque[changes.Pending] = collections.deque()
         self._lock = threading.Lock()
         self._submitted = [ax.live_cfg for ax in axes]   # each axis's config with every submitted change
         self.events: list[dict] = []     # the changes applied, for status and the summary
+
+    def _any_input(self) -> bool:
+        return bool(self.setpoint_sinks) or any(rx is not None for rx in self.receivers)
 
     @property
     def receiver(self) -> Any:
@@ -92,9 +96,9 @@ class Inputs:
         run (a late wake) leaves them to the next tick's spin too, unless the last one did
         not run either: a setpoint waits one tick at most, and the deadline decodes only
         when no spin does."""
-        sinks = self.setpoint_sinks
-        if not sinks and all(rx is None for rx in self.receivers):
+        if not self._taking:
             return                          # no stream: nothing to take, every tick
+        sinks = self.setpoint_sinks
         if spin:
             self._spun = tick
         elif self._spun >= tick - 1:
@@ -156,6 +160,7 @@ class Inputs:
                     elif kind != "stream" and rx is not None:
                         rx.close()
                         self.receivers[i] = None
+                    self._taking = self._any_input()
                 detail = controller_detail(ax.controller) if prepared.controller is not None else None
                 if name is not None:
                     detail = {"axis": name, **(detail or {})}
