@@ -8,8 +8,11 @@ never outlive the daemon with a half-open pipe.
 
 from __future__ import annotations
 
+import ctypes
 import os
+import platform
 import select
+import struct
 import subprocess
 import sys
 
@@ -31,16 +34,24 @@ def spawn(module: str, *args: str) -> subprocess.Popen:
 
 
 def lower_priority(policy: str = "idle") -> bool:
-    """Called by a helper process first thing. ``idle``: SCHED_IDLE (unprivileged), so the
-    helper only ever runs on CPU time nobody else wants. Why: the kernel tends to wake a
-    pipe's reader on the writer's CPU, so the log writer's ~1 ms zstd chunk flush sat on
-    the loop thread's CPU when the loop's sleep ended, and a normal or nice +10 batch
-    helper was not preempted at once: the ticks a flush touched were up to ~0.5-1 ms late
-    (bench_logging, p90 over flushes 637 µs; nice +10 SCHED_BATCH 479 µs; SCHED_IDLE 9 µs).
-    A loop at SCHED_FIFO preempts a normal helper anyway (p90 11 µs), and a SCHED_IDLE
-    helper falls behind on a saturated machine: the log writer uses it only when asked
-    (log.writer_sched: idle); the live server, whose frames may be dropped, always.
-    ``normal``: leave it as started. Returns whether the policy was changed."""
+    """Called by a helper process first thing (its threads inherit it). Why: the kernel tends
+    to wake a pipe's reader on the writer's CPU, so the log writer's few-ms chunk flush sat on
+    the loop thread's CPU when the loop's sleep ended, and the kernel let a plain (normal)
+    helper finish its turn before it ran the loop: the ticks a flush touched were ~0.5-4 ms
+    late (bench_logging --sched-ab; results/2026-12-17-s7-flush.md).
+
+    ``yield`` (the log writer's default): the helper keeps its scheduling class, nice and CPU
+    share, and asks the kernel (EEVDF, Linux >= 6.12) for long turns (LONG_SLICE_NS): a
+    waking task with the default, shorter slice, the loop among them, then preempts it at
+    once. Unprivileged and undoable, so it never falls behind on a saturated machine (a
+    SIGKILL of the daemon loses no more than with ``normal``). Only a helper at SCHED_OTHER or
+    SCHED_BATCH is changed: at SCHED_FIFO (the service unit's) the loop above preempts it.
+    ``idle``: SCHED_IDLE, so the helper only ever runs on CPU time nobody else wants; it falls
+    behind on a saturated machine, and an unprivileged process cannot leave SCHED_IDLE again
+    (RLIMIT_NICE): for the live server, whose frames may be dropped. ``normal``: leave it as
+    started. Returns whether the scheduling was changed."""
+    if policy == "yield":
+        return ask_slice(LONG_SLICE_NS)
     if policy != "idle":
         return False
     try:
@@ -48,6 +59,67 @@ def lower_priority(policy: str = "idle") -> bool:
         return True
     except (AttributeError, OSError):      # not Linux
         return False
+
+
+# A helper's slice under "yield": long enough that the loop's default slice (0.7 ms x
+# (1 + log2 CPUs)) is nearly always shorter, so its wake-up preempts; below EEVDF's 100 ms cap.
+LONG_SLICE_NS = 20_000_000
+# sched_setattr(2) / sched_getattr(2), not in Python's os module: their numbers on the ABIs bowdend runs on.
+_SCHED_ATTR_NR = {"x86_64": (314, 315), "aarch64": (274, 275), "riscv64": (274, 275),
+                  "armv7l": (380, 381), "armv6l": (380, 381), "i686": (351, 352)}
+_ATTR = struct.Struct("=IIQiIQQQ")      # size, policy, flags, nice, priority, runtime (the slice), deadline, period
+_FAIR = (getattr(os, "SCHED_OTHER", 0), getattr(os, "SCHED_BATCH", 3))
+
+
+def _libc() -> tuple[ctypes.CDLL, tuple[int, int]] | None:
+    nrs = _SCHED_ATTR_NR.get(platform.machine())
+    if nrs is None or not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(None, use_errno=True), nrs
+    except OSError:
+        return None
+
+
+def sched_attr(tid: int = 0) -> tuple[int, int, int] | None:
+    """(policy, nice, slice ns) of thread ``tid`` (0: this one) by sched_getattr; slice 0 on a
+    kernel without custom slices. None where the call is unavailable."""
+    lib = _libc()
+    if lib is None:
+        return None
+    libc, (_, get_nr) = lib
+    buf = ctypes.create_string_buffer(_ATTR.size)
+    if libc.syscall(get_nr, tid, buf, _ATTR.size, 0) != 0:
+        return None
+    _, policy, _, nice, _, runtime, _, _ = _ATTR.unpack(buf.raw)
+    return policy, nice, runtime
+
+
+def ask_slice(slice_ns: int) -> bool:
+    """Every thread of this process at a fair policy: the same policy and nice, asking for
+    ``slice_ns`` per turn. True if every such thread has it now (read back: a kernel without
+    custom slices accepts the call and ignores it)."""
+    lib = _libc()
+    if lib is None:
+        return False
+    libc, (set_nr, _) = lib
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    ok = False
+    for tid in tids:
+        now = sched_attr(tid)
+        if now is None or now[0] not in _FAIR:
+            continue                        # real-time (the service's helpers): left as they are
+        buf = ctypes.create_string_buffer(_ATTR.pack(_ATTR.size, now[0], 0, now[1], 0, slice_ns, 0, 0), _ATTR.size)
+        if libc.syscall(set_nr, tid, buf, 0) != 0:
+            return False
+        got = sched_attr(tid)
+        if got is None or got[2] != slice_ns:
+            return False
+        ok = True
+    return ok
 
 
 def first_line(proc: subprocess.Popen, timeout: float) -> str | None:

@@ -232,11 +232,14 @@ class LogConfig:
     # process: the MCAP writer runs in a child process (its Python work off the loop's GIL,
     # and it finishes the file if the daemon is killed); thread: in this process.
     writer: str = field(default="process", metadata=_check(choices=("process", "thread")))
-    # normal: the writer process is scheduled as the daemon (a SCHED_FIFO loop preempts it;
-    # it keeps up on a saturated machine, so a SIGKILL loses < 16 ticks); idle: SCHED_IDLE,
-    # so a chunk flush never delays a loop without real-time priority, but on a saturated
-    # machine it falls behind and a SIGKILL then loses what the daemon still held.
-    writer_sched: str = field(default="normal", metadata=_check(choices=("idle", "normal")))
+    # yield: the writer process keeps the daemon's scheduling and CPU share but asks for long
+    # turns (a 20 ms EEVDF slice), so the loop waking up preempts a chunk flush at once (a loop
+    # without real-time priority is not delayed by it) and it keeps up on a saturated machine
+    # (a SIGKILL loses < 16 ticks); a kernel before 6.12 has no such slices: then as normal.
+    # normal: scheduled as the daemon (a SCHED_FIFO loop preempts it; without real-time priority
+    # a chunk flush may delay a tick by ms). idle: SCHED_IDLE, so a chunk flush never delays the
+    # loop, but on a saturated machine it falls behind and a SIGKILL then loses what the daemon held.
+    writer_sched: str = field(default="yield", metadata=_check(choices=("yield", "normal", "idle")))
 
 
 @dataclass(frozen=True)

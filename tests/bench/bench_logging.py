@@ -29,12 +29,67 @@ from bowdend.runtime.daemon import Daemon
 from bowdend.log import schema
 from bowdend.log.writer import TickLogWriter
 from tests.bench import common
-from tests.bench.bench_tick import BatchSpans, read_log, stall_stats
+from tests.bench.bench_tick import BatchSpans, stall_stats
 
 META = {"config": "bench", "version": "bench"}
 
 
-def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str) -> dict:
+class Volume:
+    """Every TickRecord the loop logs written ``n`` times (the volume of ``n`` axes on one channel,
+    until the loop has several): wraps the writers' ``write`` in this process for the block."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __enter__(self):
+        from bowdend.log.proc import ProcessLogWriter
+        self._origs = {cls: cls.write for cls in (ProcessLogWriter, TickLogWriter)}
+        if self.n > 1:
+            extra, tick = range(self.n - 1), schema.TickRecord
+            for cls, orig in self._origs.items():
+                def write(w, rec, _orig=orig):  # type: ignore[no-untyped-def]
+                    _orig(w, rec)
+                    if rec.__class__ is tick:
+                        for _ in extra:
+                            _orig(w, rec)
+                cls.write = write
+        return self
+
+    def __exit__(self, *exc):
+        for cls, orig in self._origs.items():
+            cls.write = orig
+
+
+def read_log(path: str) -> np.ndarray:
+    """The /bowdend/tick records of a log as a structured array (mcap's own reader; the
+    other channels, e.g. /bowdend/event, left out)."""
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        payloads = [m.data[4:] for _, ch, m in make_reader(f).iter_messages(topics=[schema.TOPIC])]
+    return np.frombuffer(b"".join(payloads), dtype=schema.DTYPE)
+
+
+def control_windows(t: np.ndarray, spans, period: int, shift_ns: int = 100_000_000) -> dict:
+    """The chunk-flush statistic over windows with no flush: each chunk flush's window moved
+    ``shift_ns`` later (between two flushes at any volume here): the worst late+step of the
+    ticks in each, p50/p90/max. What the host's noise alone gives that statistic in this run."""
+    dl = t["t_ns"].astype(np.int64)
+    done = t["wake_late_ns"].astype(np.int64) + t["step_ns"].astype(np.int64)
+    order = np.argsort(dl)
+    dl, done = dl[order], done[order]
+    worst = []
+    for s0, e0, chunk in spans:
+        if not chunk:
+            continue
+        a, b = np.searchsorted(dl, [s0 + shift_ns, e0 + shift_ns + period])
+        if b > a and done[a:b].max() < common.PAUSE_NS:
+            worst.append(done[a:b].max() / 1e3)
+    w = np.asarray(worst, dtype=float)
+    return {"windows": len(w), "p50_us": common.pct(w, 50), "p90_us": common.pct(w, 90),
+            "max_us": float(w.max()) if len(w) else math.nan}
+
+
+def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str, volume: int = 1) -> dict:
     # the flush-collision analysis times the writer's batches (BatchSpans: in this process for
     # the thread writer, in the writer process for the process writer)
     cfg = common.bench_cfg(f"log.writer={writer}", *overrides)
@@ -46,7 +101,7 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
     else:
         bus, rig_bus, rig = common.open_rig(cfg)
     try:
-        with BatchSpans() as spans:
+        with BatchSpans() as spans, Volume(volume):
             d = Daemon(cfg, bus, duration=seconds, log_path=path, after_tick=common.rig_hook(cfg, rig))
             r = d.run()
     finally:
@@ -57,12 +112,15 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
     st = d.writer.close()
     t = read_log(path)
     shutil.rmtree(tmp, ignore_errors=True)
+    if volume > 1:                      # each tick once (its copies carry the same numbers)
+        t = t[np.unique(t["tick"], return_index=True)[1]]
     period = round(1e9 / cfg.loop.rate_hz)
     s = stall_stats(t, spans.spans, period)
+    s["control"] = control_windows(t, spans.spans, period)
     chunk = s["chunk"]
     # how far past its deadline each tick's command went out
     done = t["wake_late_ns"].astype(np.int64) + t["step_ns"].astype(np.int64)
-    return {"bus": bus_kind, "seconds": seconds, "loadavg": la, "ticks": r.ticks, "fault": r.fault,
+    return {"bus": bus_kind, "seconds": seconds, "volume": volume, "loadavg": la, "ticks": r.ticks, "fault": r.fault,
             "written": st.written, "bytes": st.bytes, "bytes_per_tick_gross": st.bytes / max(st.written, 1),
             "writer_busy_us_per_tick": st.busy_ns / max(st.written, 1) / 1e3,
             "max_queue_depth": st.max_queue_depth, "dropped": st.dropped,
@@ -73,27 +131,116 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
 WRITERS = ("off", "thread", "process")
 
 
-def sched_ab(seconds: float, runs: int, log=print) -> dict:
-    """log.writer_sched idle (the default) vs normal, interleaved: the worst late+step of the
-    ticks each chunk flush of the writer process touched, and the untouched ticks."""
-    out: dict = {"idle": [], "normal": []}
+SCHEDS = ("normal", "yield", "idle")
+
+
+def sched_ab(seconds: float, runs: int, log=print, scheds: tuple[str, ...] = SCHEDS, volumes: tuple[int, ...] = (1,),
+             priorities: tuple[int | None, ...] = (None,)) -> dict:
+    """log.writer_sched choices side by side, interleaved (every configuration once per round):
+    the worst late+step of the ticks each chunk flush of the writer process touched, and the
+    untouched ticks. Configurations: each sched x volume (TickRecords per tick, see Volume) x
+    loop priority (None: no real-time scheduling; N: the loop at SCHED_FIFO N)."""
+    confs = [(s, v, p) for p in priorities for v in volumes for s in scheds]
+    out: dict = {_key(*c): [] for c in confs}
     for i in range(runs):
-        for sched in ("idle", "normal"):
-            x = live(seconds, "null", "process", f"log.writer_sched={sched}")
+        for sched, vol, prio in confs:
+            ov = [f"log.writer_sched={sched}"] + ([f"loop.priority={prio}"] if prio else [])
+            x = live(seconds, "null", "process", *ov, volume=vol)
             c, rest = x["stall"]["chunk"], x["stall"]["rest"]
-            out[sched].append({"p50_us": c["event_done_us_p50"], "p90_us": c["event_done_us_p90"],
-                               "max_us": c["event_done_us_max"], "flushes": c["batches"],
-                               "rest_p99_us": rest["done_us_p99"], "rest_p999_us": rest["done_us_p999"],
-                               "loadavg": x["loadavg"]})
-            log(f"  writer_sched {sched} run {i + 1}/{runs}: worst late+step per chunk flush p50/p90/max "
-                f"{c['event_done_us_p50']:.0f}/{c['event_done_us_p90']:.0f}/{c['event_done_us_max']:.0f} us; "
-                f"untouched ticks p99/p99.9 {rest['done_us_p99']:.0f}/{rest['done_us_p999']:.0f} us")
-    med = {k: {f: common.med(r[f] for r in v) for f in ("p50_us", "p90_us", "max_us", "rest_p99_us", "rest_p999_us")}
-           for k, v in out.items()}
+            out[_key(sched, vol, prio)].append({
+                "p50_us": c["event_done_us_p50"], "p90_us": c["event_done_us_p90"], "max_us": c["event_done_us_max"],
+                "flushes": c["batches"], "flush_us_p50": c["batch_us_p50"],
+                "batch_p90_us": x["stall"]["batch"]["event_done_us_p90"], "control_p90_us": x["stall"]["control"]["p90_us"],
+                "rest_p99_us": rest["done_us_p99"], "rest_p999_us": rest["done_us_p999"],
+                "dropped": x["dropped"], "max_queue_depth": x["max_queue_depth"], "loadavg": x["loadavg"]})
+            log(f"  {_key(sched, vol, prio)} run {i + 1}/{runs}: worst late+step per chunk flush p50/p90/max "
+                f"{c['event_done_us_p50']:.0f}/{c['event_done_us_p90']:.0f}/{c['event_done_us_max']:.0f} us "
+                f"({c['batches']} flushes, {c['batch_us_p50']:.0f} us each); other batches p90 "
+                f"{x['stall']['batch']['event_done_us_p90']:.0f} us; no-flush windows p90 "
+                f"{x['stall']['control']['p90_us']:.0f} us; untouched ticks p99/p99.9 "
+                f"{rest['done_us_p99']:.0f}/{rest['done_us_p999']:.0f} us; load {x['loadavg'][0]:.2f}")
+    fields = ("p50_us", "p90_us", "max_us", "batch_p90_us", "control_p90_us", "rest_p99_us", "rest_p999_us", "flushes",
+              "flush_us_p50")
+    med = {k: {f: common.med(r[f] for r in v) for f in fields} for k, v in out.items()}
     for k, m in med.items():
-        log(f"  writer_sched {k} (median of {runs}): per chunk flush p50/p90/max {m['p50_us']:.0f}/{m['p90_us']:.0f}/"
-            f"{m['max_us']:.0f} us; untouched p99/p99.9 {m['rest_p99_us']:.0f}/{m['rest_p999_us']:.0f} us")
+        log(f"  {k} (median of {runs}): per chunk flush p50/p90/max {m['p50_us']:.0f}/{m['p90_us']:.0f}/"
+            f"{m['max_us']:.0f} us; other batches p90 {m['batch_p90_us']:.0f} us; no-flush windows p90 "
+            f"{m['control_p90_us']:.0f} us; untouched p99/p99.9 "
+            f"{m['rest_p99_us']:.0f}/{m['rest_p999_us']:.0f} us")
     return {"runs": out, "median": med, "seconds": seconds}
+
+
+def _key(sched: str, volume: int, priority: int | None) -> str:
+    return f"writer_sched {sched}, volume x{volume}, loop {f'SCHED_FIFO {priority}' if priority else 'SCHED_OTHER'}"
+
+
+def serve(path: str, sched: str, volume: int, seconds: float) -> None:
+    """A Daemon on the null bus logging to ``path`` (``volume`` TickRecords per tick), until killed:
+    the process kill_loss SIGKILLs."""
+    common.quiet_events()
+    cfg = common.bench_cfg("log.writer=process", f"log.writer_sched={sched}")
+    bus = common.NullBus(cfg)
+    with Volume(volume):
+        Daemon(cfg, bus, duration=seconds, log_path=path).run()
+
+
+def kill_loss(kills: int, scheds: tuple[str, ...], volumes: tuple[int, ...], burners: int, log=print) -> dict:
+    """SIGKILL the daemon at a random moment (0.5-2.5 s into logging) with ``burners`` CPU-bound
+    processes at normal priority (a saturated machine), each sched x volume interleaved: the ticks
+    lost, i.e. from the last tick in the log to the kill, read once the writer process finished the
+    file (what the log keeps) and at once (test_kill's reading, a lower bound on the file's state)."""
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+    import warnings
+    from bowdend.log.reader import read_ticks
+    rng = random.Random(20261217)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(burners)]
+    out: dict = {}
+    tmp = common.tmpdir()
+    code = "import sys; from tests.bench.bench_logging import serve; serve(sys.argv[1], sys.argv[2], int(sys.argv[3]), 60.0)"
+    try:
+        for i in range(kills):
+            for sched in scheds:
+                for vol in volumes:
+                    path = os.path.join(tmp, f"k-{sched}-{vol}-{i}.mcap")
+                    proc = subprocess.Popen([sys.executable, "-c", code, path, sched, str(vol)],
+                                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                    deadline = time.monotonic() + 60
+                    while time.monotonic() < deadline and not (os.path.exists(path) and os.path.getsize(path) > 0):
+                        time.sleep(0.02)
+                    time.sleep(rng.uniform(0.5, 2.5))
+                    kill_ns = time.monotonic_ns()
+                    os.kill(proc.pid, signal.SIGKILL)
+                    proc.wait(30)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        t0 = read_ticks(path)
+                        end = time.monotonic() + 60
+                        t = read_ticks(path)
+                        while t.truncated and time.monotonic() < end:
+                            time.sleep(0.1)
+                            t = read_ticks(path)
+                    lost = [(kill_ns - int(x["t_ns"][-1])) / 1e6 if len(x) else math.inf for x in (t, t0)]
+                    out.setdefault(f"{sched} x{vol}", []).append({"lost_ms": lost[0], "lost_ms_at_once": lost[1],
+                                                                  "finished": not t.truncated})
+                    log(f"  kill {sched} x{vol} {i + 1}/{kills}: lost {lost[0]:.0f} ms once finished "
+                        f"({'finished' if not t.truncated else 'NOT finished'}), {lost[1]:.0f} ms at once")
+                    os.unlink(path)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+        shutil.rmtree(tmp, ignore_errors=True)
+    summ = {k: {"lost_ms_median": common.med(r["lost_ms"] for r in v), "lost_ms_max": max(r["lost_ms"] for r in v),
+                "lost_ms_at_once_max": max(r["lost_ms_at_once"] for r in v),
+                "unfinished": sum(not r["finished"] for r in v)} for k, v in out.items()}
+    for k, m in summ.items():
+        log(f"  kill {k}: lost median/max {m['lost_ms_median']:.0f}/{m['lost_ms_max']:.0f} ms once finished, "
+            f"max {m['lost_ms_at_once_max']:.0f} ms at once; {m['unfinished']} files not finished")
+    return {"runs": out, "summary": summ, "burners": burners}
 
 
 def tail_run(seconds: float, writer: str, priority: int | None = None) -> dict:
@@ -362,12 +509,29 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int)
     ap.add_argument("--json")
     ap.add_argument("--tails-only", action="store_true", help="only the off/thread/process tail comparison")
-    ap.add_argument("--sched-ab", action="store_true", help="only log.writer_sched idle vs normal (chunk-flush collisions)")
-    ap.add_argument("--priority", type=int, help="with --tails-only: the loop at SCHED_FIFO this priority")
+    ap.add_argument("--sched-ab", action="store_true", help="only log.writer_sched choices side by side (chunk-flush collisions), see --scheds --volume --priority")
+    ap.add_argument("--priority", type=int, nargs="*",
+                    help="with --tails-only: the loop at SCHED_FIFO this priority; with --sched-ab: the loop "
+                         "priorities to compare (0: no real-time scheduling)")
+    ap.add_argument("--scheds", default=",".join(SCHEDS), help="with --sched-ab: the log.writer_sched choices")
+    ap.add_argument("--volume", type=int, nargs="*", default=[1],
+                    help="with --sched-ab: TickRecords per tick (8: the volume of 8 axes)")
+    ap.add_argument("--kill-loss", type=int, metavar="KILLS",
+                    help="only the SIGKILL loss: KILLS kills per --scheds x --volume, with --burners")
+    ap.add_argument("--burners", type=int, default=2, help="with --kill-loss: CPU-bound processes beside it")
     args = ap.parse_args(argv)
+    if args.kill_loss:
+        res = kill_loss(args.kill_loss, tuple(args.scheds.split(",")), tuple(args.volume), args.burners)
+        if args.json:
+            import json
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=1, default=float)
+        return 0
     if args.sched_ab:
         common.quiet_events()
-        res = sched_ab(args.seconds or 15.0, args.runs or 3)
+        prios = tuple(p or None for p in args.priority) if args.priority else (None,)
+        res = sched_ab(args.seconds or 15.0, args.runs or 3, scheds=tuple(args.scheds.split(",")),
+                       volumes=tuple(args.volume), priorities=prios)
         if args.json:
             import json
             with open(args.json, "w") as f:
@@ -375,7 +539,7 @@ def main(argv=None) -> int:
         return 0
     if args.tails_only:
         common.quiet_events()
-        res = tails(args.seconds or 20.0, args.runs or 3, priority=args.priority)
+        res = tails(args.seconds or 20.0, args.runs or 3, priority=args.priority[0] if args.priority else None)
         if args.json:
             import json
             with open(args.json, "w") as f:
