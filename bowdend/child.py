@@ -95,16 +95,17 @@ def sched_attr(tid: int = 0) -> tuple[int, int, int] | None:
     return policy, nice, runtime
 
 
-def ask_slice(slice_ns: int) -> bool:
-    """Every thread of this process at a fair policy: the same policy and nice, asking for
-    ``slice_ns`` per turn. True if every such thread has it now (read back: a kernel without
-    custom slices accepts the call and ignores it)."""
+def ask_slice(slice_ns: int, this_thread: bool = False) -> bool:
+    """Every thread of this process (``this_thread``: the calling one only) at a fair policy:
+    the same policy and nice, asking for ``slice_ns`` per turn (EEVDF clamps it to 0.1-100 ms).
+    True if every such thread has it now (read back: a kernel without custom slices accepts
+    the call and ignores it)."""
     lib = _libc()
     if lib is None:
         return False
     libc, (set_nr, _) = lib
     try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
+        tids = [0] if this_thread else [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         tids = [0]
     ok = False

@@ -60,6 +60,33 @@ class Volume:
             cls.write = orig
 
 
+class LoopSlice:
+    """The loop thread asks for a short EEVDF slice (``child.ask_slice(ns, this_thread=True)``
+    right after its setup_realtime) for the block: what the loop side could add (a waking task
+    with a shorter slice than the running one preempts it). Bench-only, for the comparison."""
+
+    def __init__(self, ns: int | None) -> None:
+        self.ns = ns
+
+    def __enter__(self):
+        from bowdend import child
+        from bowdend.runtime import daemon
+        self._orig = orig = daemon.setup_realtime
+        if self.ns:
+            ns = self.ns
+
+            def setup(*a, **k):  # type: ignore[no-untyped-def]
+                rep = orig(*a, **k)
+                child.ask_slice(ns, this_thread=True)
+                return rep
+            daemon.setup_realtime = setup
+        return self
+
+    def __exit__(self, *exc):
+        from bowdend.runtime import daemon
+        daemon.setup_realtime = self._orig
+
+
 def read_log(path: str) -> np.ndarray:
     """The /bowdend/tick records of a log as a structured array (mcap's own reader; the
     other channels, e.g. /bowdend/event, left out)."""
@@ -89,7 +116,8 @@ def control_windows(t: np.ndarray, spans, period: int, shift_ns: int = 100_000_0
             "max_us": float(w.max()) if len(w) else math.nan}
 
 
-def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str, volume: int = 1) -> dict:
+def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str, volume: int = 1,
+         loop_slice_ns: int | None = None) -> dict:
     # the flush-collision analysis times the writer's batches (BatchSpans: in this process for
     # the thread writer, in the writer process for the process writer)
     cfg = common.bench_cfg(f"log.writer={writer}", *overrides)
@@ -101,7 +129,7 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
     else:
         bus, rig_bus, rig = common.open_rig(cfg)
     try:
-        with BatchSpans() as spans, Volume(volume):
+        with BatchSpans() as spans, Volume(volume), LoopSlice(loop_slice_ns):
             d = Daemon(cfg, bus, duration=seconds, log_path=path, after_tick=common.rig_hook(cfg, rig))
             r = d.run()
     finally:
@@ -144,8 +172,10 @@ def sched_ab(seconds: float, runs: int, log=print, scheds: tuple[str, ...] = SCH
     out: dict = {_key(*c): [] for c in confs}
     for i in range(runs):
         for sched, vol, prio in confs:
-            ov = [f"log.writer_sched={sched}"] + ([f"loop.priority={prio}"] if prio else [])
-            x = live(seconds, "null", "process", *ov, volume=vol)
+            # "yield+loop": log.writer_sched yield and the loop thread at a 0.1 ms slice (LoopSlice)
+            name, _, loop = sched.partition("+")
+            ov = [f"log.writer_sched={name}"] + ([f"loop.priority={prio}"] if prio else [])
+            x = live(seconds, "null", "process", *ov, volume=vol, loop_slice_ns=100_000 if loop else None)
             c, rest = x["stall"]["chunk"], x["stall"]["rest"]
             out[_key(sched, vol, prio)].append({
                 "p50_us": c["event_done_us_p50"], "p90_us": c["event_done_us_p90"], "max_us": c["event_done_us_max"],
@@ -176,21 +206,42 @@ def _key(sched: str, volume: int, priority: int | None) -> str:
 
 def serve(path: str, sched: str, volume: int, seconds: float) -> None:
     """A Daemon on the null bus logging to ``path`` (``volume`` TickRecords per tick), until killed:
-    the process kill_loss SIGKILLs."""
+    the process kill_loss SIGKILLs. The t_ns of the last TickRecord the loop handed to the writer
+    goes to ``path + ".handed"`` (a shared mapping: it survives the SIGKILL)."""
+    import mmap
+    import struct
+    from bowdend.log.proc import ProcessLogWriter
     common.quiet_events()
     cfg = common.bench_cfg("log.writer=process", f"log.writer_sched={sched}")
     bus = common.NullBus(cfg)
+    with open(path + ".handed", "w+b") as f:
+        f.write(bytes(8))
+        f.flush()
+        mm = mmap.mmap(f.fileno(), 8)
+    put, tick = struct.Struct("<q").pack_into, schema.TickRecord
     with Volume(volume):
-        Daemon(cfg, bus, duration=seconds, log_path=path).run()
+        orig = ProcessLogWriter.write
+
+        def write(w, rec):  # type: ignore[no-untyped-def]
+            orig(w, rec)
+            if rec.__class__ is tick:
+                put(mm, 0, rec.t_ns)
+        ProcessLogWriter.write = write
+        try:
+            Daemon(cfg, bus, duration=seconds, log_path=path).run()
+        finally:
+            ProcessLogWriter.write = orig
 
 
 def kill_loss(kills: int, scheds: tuple[str, ...], volumes: tuple[int, ...], burners: int, log=print) -> dict:
-    """SIGKILL the daemon at a random moment (0.5-2.5 s into logging) with ``burners`` CPU-bound
-    processes at normal priority (a saturated machine), each sched x volume interleaved: the ticks
-    lost, i.e. from the last tick in the log to the kill, read once the writer process finished the
-    file (what the log keeps) and at once (test_kill's reading, a lower bound on the file's state)."""
+    """SIGKILL the daemon at a random moment (0.5-2.5 s after its loop started logging) with
+    ``burners`` CPU-bound processes at normal priority beside it (a saturated machine), each
+    sched x volume interleaved. Lost: the ticks the loop had handed to the writer (serve's
+    ".handed") but the log does not hold, read once the writer process finished the file; and
+    the time from the last tick in the file to the kill, as test_kill reads it (at once)."""
     import random
     import signal
+    import struct
     import subprocess
     import sys
     import time
@@ -201,6 +252,13 @@ def kill_loss(kills: int, scheds: tuple[str, ...], volumes: tuple[int, ...], bur
     out: dict = {}
     tmp = common.tmpdir()
     code = "import sys; from tests.bench.bench_logging import serve; serve(sys.argv[1], sys.argv[2], int(sys.argv[3]), 60.0)"
+
+    def handed(path: str) -> int:
+        try:
+            with open(path + ".handed", "rb") as f:
+                return struct.unpack("<q", f.read(8))[0]
+        except (OSError, struct.error):
+            return 0
     try:
         for i in range(kills):
             for sched in scheds:
@@ -209,12 +267,13 @@ def kill_loss(kills: int, scheds: tuple[str, ...], volumes: tuple[int, ...], bur
                     proc = subprocess.Popen([sys.executable, "-c", code, path, sched, str(vol)],
                                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                     deadline = time.monotonic() + 60
-                    while time.monotonic() < deadline and not (os.path.exists(path) and os.path.getsize(path) > 0):
+                    while time.monotonic() < deadline and not handed(path):
                         time.sleep(0.02)
                     time.sleep(rng.uniform(0.5, 2.5))
                     kill_ns = time.monotonic_ns()
                     os.kill(proc.pid, signal.SIGKILL)
                     proc.wait(30)
+                    last_handed = handed(path)
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         t0 = read_ticks(path)
@@ -223,23 +282,27 @@ def kill_loss(kills: int, scheds: tuple[str, ...], volumes: tuple[int, ...], bur
                         while t.truncated and time.monotonic() < end:
                             time.sleep(0.1)
                             t = read_ticks(path)
-                    lost = [(kill_ns - int(x["t_ns"][-1])) / 1e6 if len(x) else math.inf for x in (t, t0)]
-                    out.setdefault(f"{sched} x{vol}", []).append({"lost_ms": lost[0], "lost_ms_at_once": lost[1],
-                                                                  "finished": not t.truncated})
-                    log(f"  kill {sched} x{vol} {i + 1}/{kills}: lost {lost[0]:.0f} ms once finished "
-                        f"({'finished' if not t.truncated else 'NOT finished'}), {lost[1]:.0f} ms at once")
+                    last = int(t["t_ns"][-1]) if len(t) else 0
+                    r = {"lost_ticks": round((last_handed - last) / 1e6), "finished": not t.truncated,
+                         "lost_ms_at_once": (kill_ns - int(t0["t_ns"][-1])) / 1e6 if len(t0) else math.inf}
+                    out.setdefault(f"{sched} x{vol}", []).append(r)
+                    log(f"  kill {sched} x{vol} {i + 1}/{kills}: {r['lost_ticks']} ticks handed to the writer "
+                        f"not in the log ({'finished' if r['finished'] else 'NOT finished'}); last tick in "
+                        f"the file {r['lost_ms_at_once']:.0f} ms before the kill (read at once)")
                     os.unlink(path)
+                    os.unlink(path + ".handed")
     finally:
         for h in hogs:
             h.kill()
             h.wait()
         shutil.rmtree(tmp, ignore_errors=True)
-    summ = {k: {"lost_ms_median": common.med(r["lost_ms"] for r in v), "lost_ms_max": max(r["lost_ms"] for r in v),
+    summ = {k: {"lost_ticks_median": common.med(r["lost_ticks"] for r in v), "lost_ticks_max": max(r["lost_ticks"] for r in v),
                 "lost_ms_at_once_max": max(r["lost_ms_at_once"] for r in v),
                 "unfinished": sum(not r["finished"] for r in v)} for k, v in out.items()}
     for k, m in summ.items():
-        log(f"  kill {k}: lost median/max {m['lost_ms_median']:.0f}/{m['lost_ms_max']:.0f} ms once finished, "
-            f"max {m['lost_ms_at_once_max']:.0f} ms at once; {m['unfinished']} files not finished")
+        log(f"  kill {k}: ticks lost median/max {m['lost_ticks_median']:.0f}/{m['lost_ticks_max']:.0f}; "
+            f"last tick in the file at most {m['lost_ms_at_once_max']:.0f} ms before the kill; "
+            f"{m['unfinished']} files not finished")
     return {"runs": out, "summary": summ, "burners": burners}
 
 
