@@ -13,7 +13,18 @@ a chunk flush causes in the loop.
   records (taken from a live log of the embedded default, so the data is real).
 - The embedded default's own numbers come from bench_tick's 60 s runs (run_all).
 
+- ``--sched-ab``: ``log.writer_sched`` choices side by side, interleaved round by round
+  (``--scheds normal,yield,idle``; ``yield+loop``: the loop thread also asks for a 0.1 ms slice),
+  x ``--volume 1 8`` (TickRecords per tick: the log volume of 8 axes) x ``--priority 0 50``
+  (the loop without real-time scheduling / at SCHED_FIFO 50): per chunk flush the worst
+  late+step of the ticks it touched, p50/p90/max, and the same statistic over windows with no
+  flush (the host's noise in that run).
+- ``--kill-loss K``: K SIGKILLs per ``--scheds`` x ``--volume`` beside ``--burners`` CPU-bound
+  processes: the ticks the loop had handed to the writer that the finished log lacks.
+
     python -m tests.bench.bench_logging [--quick] [--seconds 20] [--runs 3] [--json out.json]
+    python -m tests.bench.bench_logging --sched-ab --seconds 8 --runs 3 --volume 1 8 --priority 0 50
+    python -m tests.bench.bench_logging --kill-loss 4 --volume 1 8 --burners 2
 """
 
 from __future__ import annotations
@@ -29,12 +40,23 @@ from bowdend.runtime.daemon import Daemon
 from bowdend.log import schema
 from bowdend.log.writer import TickLogWriter
 from tests.bench import common
-from tests.bench.bench_tick import BatchSpans, read_log, stall_stats
+from tests.bench.bench_flush import SCHEDS, LoopSlice, Volume, control_windows, kill_loss, sched_ab
+from tests.bench.bench_tick import BatchSpans, stall_stats
 
 META = {"config": "bench", "version": "bench"}
 
 
-def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str) -> dict:
+def read_log(path: str) -> np.ndarray:
+    """The /bowdend/tick records of a log as a structured array (mcap's own reader; the
+    other channels, e.g. /bowdend/event, left out)."""
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        payloads = [m.data[4:] for _, ch, m in make_reader(f).iter_messages(topics=[schema.TOPIC])]
+    return np.frombuffer(b"".join(payloads), dtype=schema.DTYPE)
+
+
+def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overrides: str, volume: int = 1,
+         loop_slice_ns: int | None = None) -> dict:
     # the flush-collision analysis times the writer's batches (BatchSpans: in this process for
     # the thread writer, in the writer process for the process writer)
     cfg = common.bench_cfg(f"log.writer={writer}", *overrides)
@@ -46,7 +68,7 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
     else:
         bus, rig_bus, rig = common.open_rig(cfg)
     try:
-        with BatchSpans() as spans:
+        with BatchSpans() as spans, Volume(volume), LoopSlice(loop_slice_ns):
             d = Daemon(cfg, bus, duration=seconds, log_path=path, after_tick=common.rig_hook(cfg, rig))
             r = d.run()
     finally:
@@ -57,12 +79,15 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
     st = d.writer.close()
     t = read_log(path)
     shutil.rmtree(tmp, ignore_errors=True)
+    if volume > 1:                      # each tick once (its copies carry the same numbers)
+        t = t[np.unique(t["tick"], return_index=True)[1]]
     period = round(1e9 / cfg.loop.rate_hz)
     s = stall_stats(t, spans.spans, period)
+    s["control"] = control_windows(t, spans.spans, period)
     chunk = s["chunk"]
     # how far past its deadline each tick's command went out
     done = t["wake_late_ns"].astype(np.int64) + t["step_ns"].astype(np.int64)
-    return {"bus": bus_kind, "seconds": seconds, "loadavg": la, "ticks": r.ticks, "fault": r.fault,
+    return {"bus": bus_kind, "seconds": seconds, "volume": volume, "loadavg": la, "ticks": r.ticks, "fault": r.fault,
             "written": st.written, "bytes": st.bytes, "bytes_per_tick_gross": st.bytes / max(st.written, 1),
             "writer_busy_us_per_tick": st.busy_ns / max(st.written, 1) / 1e3,
             "max_queue_depth": st.max_queue_depth, "dropped": st.dropped,
@@ -71,29 +96,6 @@ def live(seconds: float, bus_kind: str = "null", writer: str = "thread", *overri
 
 
 WRITERS = ("off", "thread", "process")
-
-
-def sched_ab(seconds: float, runs: int, log=print) -> dict:
-    """log.writer_sched idle (the default) vs normal, interleaved: the worst late+step of the
-    ticks each chunk flush of the writer process touched, and the untouched ticks."""
-    out: dict = {"idle": [], "normal": []}
-    for i in range(runs):
-        for sched in ("idle", "normal"):
-            x = live(seconds, "null", "process", f"log.writer_sched={sched}")
-            c, rest = x["stall"]["chunk"], x["stall"]["rest"]
-            out[sched].append({"p50_us": c["event_done_us_p50"], "p90_us": c["event_done_us_p90"],
-                               "max_us": c["event_done_us_max"], "flushes": c["batches"],
-                               "rest_p99_us": rest["done_us_p99"], "rest_p999_us": rest["done_us_p999"],
-                               "loadavg": x["loadavg"]})
-            log(f"  writer_sched {sched} run {i + 1}/{runs}: worst late+step per chunk flush p50/p90/max "
-                f"{c['event_done_us_p50']:.0f}/{c['event_done_us_p90']:.0f}/{c['event_done_us_max']:.0f} us; "
-                f"untouched ticks p99/p99.9 {rest['done_us_p99']:.0f}/{rest['done_us_p999']:.0f} us")
-    med = {k: {f: common.med(r[f] for r in v) for f in ("p50_us", "p90_us", "max_us", "rest_p99_us", "rest_p999_us")}
-           for k, v in out.items()}
-    for k, m in med.items():
-        log(f"  writer_sched {k} (median of {runs}): per chunk flush p50/p90/max {m['p50_us']:.0f}/{m['p90_us']:.0f}/"
-            f"{m['max_us']:.0f} us; untouched p99/p99.9 {m['rest_p99_us']:.0f}/{m['rest_p999_us']:.0f} us")
-    return {"runs": out, "median": med, "seconds": seconds}
 
 
 def tail_run(seconds: float, writer: str, priority: int | None = None) -> dict:
@@ -362,12 +364,29 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int)
     ap.add_argument("--json")
     ap.add_argument("--tails-only", action="store_true", help="only the off/thread/process tail comparison")
-    ap.add_argument("--sched-ab", action="store_true", help="only log.writer_sched idle vs normal (chunk-flush collisions)")
-    ap.add_argument("--priority", type=int, help="with --tails-only: the loop at SCHED_FIFO this priority")
+    ap.add_argument("--sched-ab", action="store_true", help="only log.writer_sched choices side by side (chunk-flush collisions), see --scheds --volume --priority")
+    ap.add_argument("--priority", type=int, nargs="*",
+                    help="with --tails-only: the loop at SCHED_FIFO this priority; with --sched-ab: the loop "
+                         "priorities to compare (0: no real-time scheduling)")
+    ap.add_argument("--scheds", default=",".join(SCHEDS), help="with --sched-ab: the log.writer_sched choices")
+    ap.add_argument("--volume", type=int, nargs="*", default=[1],
+                    help="with --sched-ab: TickRecords per tick (8: the volume of 8 axes)")
+    ap.add_argument("--kill-loss", type=int, metavar="KILLS",
+                    help="only the SIGKILL loss: KILLS kills per --scheds x --volume, with --burners")
+    ap.add_argument("--burners", type=int, default=2, help="with --kill-loss: CPU-bound processes beside it")
     args = ap.parse_args(argv)
+    if args.kill_loss:
+        res = kill_loss(args.kill_loss, tuple(args.scheds.split(",")), tuple(args.volume), args.burners)
+        if args.json:
+            import json
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=1, default=float)
+        return 0
     if args.sched_ab:
         common.quiet_events()
-        res = sched_ab(args.seconds or 15.0, args.runs or 3)
+        prios = tuple(p or None for p in args.priority) if args.priority else (None,)
+        res = sched_ab(args.seconds or 15.0, args.runs or 3, scheds=tuple(args.scheds.split(",")),
+                       volumes=tuple(args.volume), priorities=prios)
         if args.json:
             import json
             with open(args.json, "w") as f:
@@ -375,7 +394,7 @@ def main(argv=None) -> int:
         return 0
     if args.tails_only:
         common.quiet_events()
-        res = tails(args.seconds or 20.0, args.runs or 3, priority=args.priority)
+        res = tails(args.seconds or 20.0, args.runs or 3, priority=args.priority[0] if args.priority else None)
         if args.json:
             import json
             with open(args.json, "w") as f:
