@@ -19,12 +19,16 @@ a chunk flush causes in the loop.
   (the loop without real-time scheduling / at SCHED_FIFO 50): per chunk flush the worst
   late+step of the ticks it touched, p50/p90/max, and the same statistic over windows with no
   flush (the host's noise in that run).
+- ``--chunk-sizes --chunk-kib 256,32``: per chunk size, bytes per tick of a 60 s log of the
+  simulated rig and the wall time of ``bowdend replay`` on it (median of ``--runs``).
 - ``--kill-loss K``: K SIGKILLs per ``--scheds`` x ``--volume`` beside ``--burners`` CPU-bound
   processes: the ticks the loop had handed to the writer that the finished log lacks.
 
     python -m tests.bench.bench_logging [--quick] [--seconds 20] [--runs 3] [--json out.json]
     python -m tests.bench.bench_logging --sched-ab --seconds 8 --runs 3 --volume 1 8 --priority 0 50
-    python -m tests.bench.bench_logging --kill-loss 4 --volume 1 8 --burners 2
+    python -m tests.bench.bench_logging --kill-loss 4 --volume 1 8 --burners 2 [--chunk-kib 32]
+    python -m tests.bench.bench_logging --sched-ab --chunk-kib 256,64,32 --scheds normal,yield --volume 1 8
+    python -m tests.bench.bench_logging --chunk-sizes --chunk-kib 256,32 --runs 3
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from bowdend.runtime.daemon import Daemon
 from bowdend.log import schema
 from bowdend.log.writer import TickLogWriter
 from tests.bench import common
-from tests.bench.bench_flush import SCHEDS, LoopSlice, Volume, control_windows, kill_loss, sched_ab
+from tests.bench.bench_flush import SCHEDS, LoopSlice, Volume, chunk_sizes, control_windows, kill_loss, sched_ab
 from tests.bench.bench_tick import BatchSpans, stall_stats
 
 META = {"config": "bench", "version": "bench"}
@@ -357,6 +361,10 @@ def targets(res: dict, embedded: dict | None = None) -> list[dict]:
     return out
 
 
+def _chunks(arg: str | None) -> tuple[int | None, ...]:
+    return tuple(int(k) for k in arg.split(",")) if arg else (None,)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -371,12 +379,25 @@ def main(argv=None) -> int:
     ap.add_argument("--scheds", default=",".join(SCHEDS), help="with --sched-ab: the log.writer_sched choices")
     ap.add_argument("--volume", type=int, nargs="*", default=[1],
                     help="with --sched-ab: TickRecords per tick (8: the volume of 8 axes)")
+    ap.add_argument("--chunk-kib", help="with --sched-ab / --kill-loss: log.chunk_kib values to compare, e.g. 256,64,32")
     ap.add_argument("--kill-loss", type=int, metavar="KILLS",
                     help="only the SIGKILL loss: KILLS kills per --scheds x --volume, with --burners")
+    ap.add_argument("--chunk-sizes", action="store_true",
+                    help="only, per --chunk-kib: B/tick of a --seconds (60) run on the simulated rig and its replay time")
     ap.add_argument("--burners", type=int, default=2, help="with --kill-loss: CPU-bound processes beside it")
     args = ap.parse_args(argv)
+    if args.chunk_sizes:
+        common.quiet_events()
+        res = chunk_sizes(tuple(k for k in _chunks(args.chunk_kib or "256,64,32") if k), args.seconds or 60.0,
+                          args.runs or 3)
+        if args.json:
+            import json
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=1, default=float)
+        return 0
     if args.kill_loss:
-        res = kill_loss(args.kill_loss, tuple(args.scheds.split(",")), tuple(args.volume), args.burners)
+        res = kill_loss(args.kill_loss, tuple(args.scheds.split(",")), tuple(args.volume), args.burners,
+                        chunks=_chunks(args.chunk_kib))
         if args.json:
             import json
             with open(args.json, "w") as f:
@@ -386,7 +407,7 @@ def main(argv=None) -> int:
         common.quiet_events()
         prios = tuple(p or None for p in args.priority) if args.priority else (None,)
         res = sched_ab(args.seconds or 15.0, args.runs or 3, scheds=tuple(args.scheds.split(",")),
-                       volumes=tuple(args.volume), priorities=prios)
+                       volumes=tuple(args.volume), priorities=prios, chunks=_chunks(args.chunk_kib))
         if args.json:
             import json
             with open(args.json, "w") as f:
