@@ -361,6 +361,14 @@ def targets(res: dict, embedded: dict | None = None) -> list[dict]:
     return out
 
 
+def _dump(res: dict, path: str | None) -> int:
+    if path:
+        import json
+        with open(path, "w") as f:
+            json.dump(res, f, indent=1, default=float)
+    return 0
+
+
 def _chunks(arg: str | None) -> tuple[int | None, ...]:
     return tuple(int(k) for k in arg.split(",")) if arg else (None,)
 
@@ -390,37 +398,21 @@ def main(argv=None) -> int:
         common.quiet_events()
         res = chunk_sizes(tuple(k for k in _chunks(args.chunk_kib or "256,64,32") if k), args.seconds or 60.0,
                           args.runs or 3)
-        if args.json:
-            import json
-            with open(args.json, "w") as f:
-                json.dump(res, f, indent=1, default=float)
-        return 0
+        return _dump(res, args.json)
     if args.kill_loss:
         res = kill_loss(args.kill_loss, tuple(args.scheds.split(",")), tuple(args.volume), args.burners,
                         chunks=_chunks(args.chunk_kib))
-        if args.json:
-            import json
-            with open(args.json, "w") as f:
-                json.dump(res, f, indent=1, default=float)
-        return 0
+        return _dump(res, args.json)
     if args.sched_ab:
         common.quiet_events()
         prios = tuple(p or None for p in args.priority) if args.priority else (None,)
         res = sched_ab(args.seconds or 15.0, args.runs or 3, scheds=tuple(args.scheds.split(",")),
                        volumes=tuple(args.volume), priorities=prios, chunks=_chunks(args.chunk_kib))
-        if args.json:
-            import json
-            with open(args.json, "w") as f:
-                json.dump(res, f, indent=1, default=float)
-        return 0
+        return _dump(res, args.json)
     if args.tails_only:
         common.quiet_events()
         res = tails(args.seconds or 20.0, args.runs or 3, priority=args.priority[0] if args.priority else None)
-        if args.json:
-            import json
-            with open(args.json, "w") as f:
-                json.dump(res, f, default=float)
-        return 0
+        return _dump(res, args.json)
     res = run(args.quick, args.seconds, args.runs)
     common.report(res, rows(res), targets(res), args.json)
     return 0
