@@ -222,7 +222,8 @@ class SimConfig:
 @dataclass(frozen=True)
 class LogConfig:
     path: str | None = "logs/bowdend-{time}.mcap"   # None: no log
-    chunk_kib: int = field(default=256, metadata=_check(1, 65536))   # chunks close at max_loss_s / 2 anyway
+    # 32 KiB: a chunk flush (zstd) holds the writer ~0.15 ms, not ~2 ms (bench results s7-chunks); +1 % on disk
+    chunk_kib: int = field(default=32, metadata=_check(1, 65536))    # chunks close at max_loss_s / 2 anyway
     compression: str = field(default="zstd", metadata=_check(choices=("zstd", "lz4", "none")))
     # A failed log write (disk full, I/O error) never blocks the loop. stop: safe stop with a
     # fault (an experiment without its log is lost); continue: keep controlling, report it.

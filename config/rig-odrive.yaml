@@ -56,5 +56,5 @@ sim: {enabled: false}
 
 log:
   path: "/var/lib/bowdend/bowdend-{time}.mcap"
-  chunk_kib: 256
+  chunk_kib: 32
   compression: zstd

@@ -351,7 +351,7 @@ def read_log(path: str) -> np.ndarray:
     so this does not depend on bowdend.log.reader)."""
     from mcap.reader import make_reader
     with open(path, "rb") as f:
-        payloads = [m.data[4:] for _, _, m in make_reader(f).iter_messages()]
+        payloads = [m.data[4:] for _, _, m in make_reader(f).iter_messages(topics=[schema.TOPIC])]
     return np.frombuffer(b"".join(payloads), dtype=schema.DTYPE)
 
 

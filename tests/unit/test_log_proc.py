@@ -149,7 +149,7 @@ def test_the_benches_span_hook_records_the_childs_batches_and_chunk_flushes(tmp_
 
 
 def test_the_writer_process_runs_sched_idle_only_when_asked(tmp_path):
-    """log.writer_sched: normal (the default) keeps the daemon's scheduling; idle: SCHED_IDLE."""
+    """log.writer_sched: normal keeps the daemon's scheduling; idle: SCHED_IDLE (yield, the default: test_writer_sched.py)."""
     for sched, policy in (("idle", os.SCHED_IDLE), ("normal", os.sched_getscheduler(0)),
                           (None, os.sched_getscheduler(0))):
         kw = {} if sched is None else {"sched": sched}
