@@ -139,6 +139,9 @@ def _target(cfg: Config, data: dict, key: str) -> tuple[dict, list[str]]:
     is that axis's entry (``axis.axis0.…`` the top of a one-axis file)."""
     parts = key.split(".")
     names = [ax.name for ax in cfg.axes] or [SINGLE]
+    if parts[0] == "axes" or parts[0].startswith("axes["):
+        raise ConfigError("--set", key[:60], f"say axis.NAME.SECTION.KEY=VALUE to change one axis (NAME one of "
+                          f"{', '.join(names)})")
     if parts[0] == "axis":
         if len(parts) < 3 or parts[1] not in names:
             raise ConfigError("--set", key[:60], f"expected axis.NAME.SECTION.KEY=VALUE with NAME one of "

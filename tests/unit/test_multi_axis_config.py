@@ -83,7 +83,9 @@ def test_set_addresses_one_axis_or_the_inherited_defaults():
     assert hip.reference.amplitude == 0.1 and knee.reference.amplitude == 0.4
     for bad, words in ((["motor.node_id=3"], "each axis has its own motor"),
                        (["axis.elbow.motor.node_id=3"], "NAME one of hip, knee"),
-                       (["axis.hip=3"], "axis.NAME.SECTION.KEY")):
+                       (["axis.hip=3"], "axis.NAME.SECTION.KEY"),
+                       (["axes[0].name=x"], "say axis.NAME.SECTION.KEY=VALUE"),
+                       (["axes=[]"], "say axis.NAME.SECTION.KEY=VALUE")):
         with pytest.raises(ConfigError, match=words):
             config.override(cfg, bad)
     one = config.load(None)
