@@ -148,7 +148,9 @@ def test_a_setpoint_is_in_the_command_of_the_tick_it_arrived(streamed):
             continue
         checked += 1
         same += r["target"][i] == pos
-    assert checked > 500 and same == checked
+    # how many arrive depends on the sender's 1 ms sleeps on a loaded host (~800 idle, ~400
+    # on a busy VM): enough ticks to mean something, and every one of them exact
+    assert checked > 200 and same == checked
 
 
 def test_silence_holds_flagged_and_the_resume_stays_within_the_bounds(streamed):
