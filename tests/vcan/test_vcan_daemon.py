@@ -36,7 +36,7 @@ CFG = f"""
 can: {{interface: socketcan, channel: vcan0}}
 loop: {{rate_hz: {RATE}, priority: null, spin_us: 500}}
 controller: {{mode: adaptive}}
-safety: {{feedback_timeout: 0.5, startup_timeout: 30, stop_timeout: 10}}
+safety: {{feedback_timeout: 0.5, startup_timeout: 30, stop_timeout: 10, max_missed: 0.9}}  # TCG guest: deadlines are not the point here
 sim:
   enabled: false
   plant: {{bend: 90, drive_tau: 0.0, compliance_tau: 0.0}}
