@@ -165,24 +165,6 @@ def frame_bits(dlc: int) -> int:
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
-def bus_load(cfg: Config) -> tuple[float, int]:
-    """(share of the bus, frames per second) of the cyclic traffic this config makes."""
-    dlcs: list[int] = []
-    for adapter in (motor(cfg), encoder(cfg), tension(cfg)):
-        if adapter is not None:
-            dlcs += list(adapter.bus_frames_per_tick())
-    if motor(cfg).needs_sync or encoder(cfg).needs_sync:
-        dlcs.append(0)          # our SYNC
-    bits = sum(frame_bits(d) for d in dlcs) * cfg.loop.rate_hz
-    return bits / bitrate(cfg), round(len(dlcs) * cfg.loop.rate_hz)
-
-
-SIMULATED_INTERFACES = frozenset({"virtual", "udp_multicast"})   # no bitrate to exceed
-
-
-def bitrate(cfg: Config) -> int:
-    b = cfg.can.get("bitrate")
-    return int(b) if isinstance(b, (int, float)) and b > 0 else cfg.safety.bus_bitrate
 
 
 SIM_HINT = "`bowdend run` without -c runs the simulated rig"
@@ -259,11 +241,6 @@ def _probe_dir(d: Path) -> None:
     fd, name = tempfile.mkstemp(dir=d, prefix=".bowdend-log-probe-")
     os.close(fd)
     os.unlink(name)
-
-
-def open_joint_bus(cfg: Config) -> can.BusABC | None:
-    """The encoder's own bus when ``joint.can`` is set, else None (it shares ``can``)."""
-    return open_bus(cfg, cfg.joint.can) if cfg.joint.can else None
 
 
 def sim_rig(cfg: Config, bus: can.BusABC, joint_bus: can.BusABC | None = None) -> SimRig:

@@ -16,7 +16,7 @@ from bowdend.config import Config
 from bowdend.errors import BowdendError, ConfigError
 from bowdend.runtime import build
 
-SIMULATED_INTERFACES = build.SIMULATED_INTERFACES
+SIMULATED_INTERFACES = frozenset({"virtual", "udp_multicast"})   # no bitrate to exceed
 
 
 def bus_key(args: dict) -> str:

@@ -125,9 +125,9 @@ def test_protocol_keys_are_checked_against_the_protocols_settings(tmp_path):
 
 
 def test_bus_load_is_computed_and_a_too_busy_config_refused(tmp_path):
-    from bowdend.runtime import build, bustopo
+    from bowdend.runtime import bustopo
     cfg = config.load(None)
-    share, fps = build.bus_load(cfg)
+    share, fps = bustopo.load(bustopo.plan(cfg)[0], cfg)
     # ODrive Set_Input_Pos (8) + estimates (8) + SYNC (0) + TPDO1 (4) per tick at 1 kHz:
     # (47+64+24) + (47+64+24) + (47+0+8) + (47+32+16) = 420 bits/tick -> 42 % of 1 Mbit/s
     assert fps == 4000 and share == pytest.approx(0.42)

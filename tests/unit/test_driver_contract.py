@@ -14,7 +14,7 @@ import can
 import pytest
 
 from bowdend import config
-from bowdend.runtime import build, bustopo
+from bowdend.runtime import bustopo
 from bowdend.drivers import base, cia301, cia402, mit, odrive, registry
 
 REPO = Path(__file__).resolve().parents[2]
@@ -124,6 +124,6 @@ def test_the_bus_load_check_runs_for_every_shipped_rig_config(rig):
     # cia402, mit and dbc drives had no bus_frames_per_tick: check_bus_load raised AttributeError
     cfg = config.load(str(REPO / "config" / f"{rig}.yaml"))
     assert cfg.can.get("interface") == "socketcan"
-    share, fps = build.bus_load(cfg)
+    share, fps = bustopo.load(bustopo.plan(cfg)[0], cfg)
     assert 0.0 < share < cfg.safety.max_bus_load and fps >= 2 * cfg.loop.rate_hz
     bustopo.check(cfg)

@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import pytest
 
-from bowdend.runtime import build
+from bowdend.runtime import build, bustopo
 from bowdend import config
 from bowdend.control import adaptive as ad
 from bowdend.drivers import dbc
@@ -75,7 +75,8 @@ def test_config_builds_the_sensor_and_counts_it_in_the_bus_load():
     assert isinstance(sensor, dbc.DbcSensor) and cfg.controller.tension_gain == 0.001
     without = config.load(None)
     assert build.tension(without) is None
-    assert build.bus_load(cfg)[1] == build.bus_load(without)[1] + 1000     # one more frame per tick
+    fps = [bustopo.load(bustopo.plan(c)[0], c)[1] for c in (cfg, without)]
+    assert fps[0] == fps[1] + 1000     # one more frame per tick
 
 
 @pytest.mark.parametrize("overrides,key,text", [
