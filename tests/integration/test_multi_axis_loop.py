@@ -145,3 +145,26 @@ def test_a_file_reference_on_one_axis_ends_the_run_when_it_ends(tmp_path):
     # the file's 1.5 s and the 0.2 s hold, on the tick grid: not the 10 s of --duration
     assert 1.6 <= r.running_ticks / 1000 <= 1.9, r.running_ticks
     assert d.axes[1].stats.summary().rmse < 0.02 and d.axes[0].stats.summary().rmse < 0.02
+
+
+def test_sigterm_mid_run_stops_every_axis_and_keeps_both_logs(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    from bowdend.log import load
+    cfg = tmp_path / "two.yaml"
+    cfg.write_text(axes_yaml(2, buses=2).replace("log: {path: null}", f"log: {{path: {tmp_path / 'run.mcap'}}}"))
+    p = subprocess.Popen([sys.executable, "-m", "bowdend.cli", "run", "-c", str(cfg), "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0 and "Traceback" not in err, err[-2000:]
+    import json
+    r = json.loads(out)
+    assert r["drive_idle"] and r["running_ticks"] > 0 and "signal" in r["stop_reason"].lower()
+    path = tmp_path / "run.mcap"
+    assert load.axes(path) == ["a0", "a1"]
+    n = [len(load.load(path, axis=a)[0]) for a in ("a0", "a1")]
+    assert n[0] == n[1] == r["ticks"]        # every tick of both axes, up to the stop
