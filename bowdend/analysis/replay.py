@@ -11,6 +11,8 @@
     bowdend replay LOG.mcap --set controller.gamma=0.2 --plant fit|sim
                                                  what-if: close the loop offline on a plant model
     bowdend replay logs/                         every *.mcap in a folder, one row each
+    bowdend replay LOG.mcap|logs/ --parquet OUT  the ticks as Parquet: one file, or for a folder a dataset
+                                                 partitioned by log (OUT/log=<run>/…; docs/parquet.md)
     bowdend replay LOG.mcap --axis knee          a log of several axes (an axes: config) has one row per
                                                  axis; --axis NAME reports that one in full (every option
                                                  above, --compare too, takes it); --csv/--plot write
@@ -255,6 +257,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError("--window must be > 0 seconds")
     if args.plot and Path(args.plot).suffix.lower() not in (".png", ".svg"):
         raise UsageError(f"--plot {args.plot}: give a .png or .svg file name")
+    if getattr(args, "parquet", None):
+        from bowdend.analysis import parquet
+        return parquet.cmd(args)
     if args.compare:
         from bowdend.analysis import compare
         return compare.cmd(args)
@@ -312,6 +317,8 @@ def register(sub: Any) -> None:
     p.add_argument("--verify", action="store_true",
                    help="re-run the controller on the logged inputs and compare the commands bit for bit")
     p.add_argument("--csv", metavar="OUT.csv", help="export the tick table")
+    p.add_argument("--parquet", metavar="OUT", help="export the ticks as Parquet (needs pyarrow): a log to one "
+                   "file, a folder of logs to a dataset partitioned by log (OUT/log=<run>/part-NNNN.parquet)")
     p.add_argument("--axis", metavar="NAME", help="a log of several axes (axes: config): report only this axis "
                    "(default: every axis, one row each)")
     p.add_argument("--window", type=float, metavar="S", help="window for the per-window RMSE/peak (default: auto)")
