@@ -12,7 +12,9 @@ Parquet is the columnar copy those engines read and filter without bowdend.
 
 Columns, in this order: ``log`` (one file only), ``axis``, the tick schema
 (``bowdend.log.schema.FIELDS``, same names and types: uint64 ``tick`` … uint8 ``phase``),
-``log_time`` (the MCAP log time, timestamp[ns, UTC]), then the log's metadata as columns:
+``log_time`` (the MCAP log time, wall clock, as timestamp[us, UTC]: Spark reads µs timestamps
+and not ns ones without a legacy flag; the exact ns is ``t_ns`` + ``wall_minus_monotonic_ns`` of
+the ``bowdend/clock`` record), then the log's metadata as columns:
 ``version``, ``controller_mode`` (the axis's; older logs: the mode in their ``controller``
 JSON) and ``period_s`` (s). The text columns are
 dictionary-encoded (a constant column costs a few bytes a row group). Every metadata record of
@@ -119,7 +121,7 @@ def schema(pa: Any, with_log: bool) -> Any:
     text = pa.dictionary(pa.int32(), pa.string())
     cols = [("log", text)] if with_log else []
     cols += [("axis", text)] + [(name, getattr(pa, typ)()) for name, typ in FIELDS]
-    cols += [("log_time", pa.timestamp("ns", tz="UTC")), ("version", text), ("controller_mode", text),
+    cols += [("log_time", pa.timestamp("us", tz="UTC")), ("version", text), ("controller_mode", text),
              ("period_s", pa.float64())]
     return pa.schema(cols)
 
@@ -133,7 +135,7 @@ def axis_table(pa: Any, table: TickTable, log: str | None) -> Any:
     arrays.append(_const(pa, table.axis, n))
     for name, typ in FIELDS:
         arrays.append(pa.array(table[name], type=getattr(pa, typ)()))
-    arrays.append(pa.array(table.log_time.view(np.int64), type=pa.int64()).cast(pa.timestamp("ns", tz="UTC")))
+    arrays.append(pa.array(table.log_time.view(np.int64) // 1000, type=pa.timestamp("us", tz="UTC")))
     arrays.append(_const(pa, meta.get("version"), n))
     arrays.append(_const(pa, _mode(meta), n))
     period = _period(table)

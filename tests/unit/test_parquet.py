@@ -83,8 +83,10 @@ def test_one_log_is_the_tick_table_bit_for_bit_with_its_metadata(tmp_path, capsy
     for name, typ in FIELDS:
         assert got.schema.field(name).type == ARROW[typ], name
         assert same(got.column(name).to_numpy(), table[name]), name
-    assert got.schema.field("log_time").type == pa.timestamp("ns", tz="UTC")
-    assert same(got.column("log_time").cast(pa.int64()).to_numpy(), table.log_time.view(np.int64))
+    assert got.schema.field("log_time").type == pa.timestamp("us", tz="UTC")
+    assert same(got.column("log_time").cast(pa.int64()).to_numpy(), table.log_time.view(np.int64) // 1000)
+    offset = int(table.metadata["bowdend/clock"]["wall_minus_monotonic_ns"])     # the exact ns, as documented
+    assert ((table["t_ns"] + offset) // 1000 == got.column("log_time").cast(pa.int64()).to_numpy()).all()
     meta = table.metadata["bowdend"]
     assert set(got.column("log").to_pylist()) == {"run-a"} and set(got.column("axis").to_pylist()) == {"axis0"}
     assert set(got.column("version").to_pylist()) == {meta["version"]}
@@ -107,7 +109,7 @@ def test_pandas_reads_the_file_as_the_reader_does(tmp_path, capsys):
     running = df[df["phase"] == int(Phase.RUNNING)]
     rmse = math.sqrt(float((running["error"] ** 2).mean()))
     assert rmse == pytest.approx(analyse(table)["rmse"], rel=1e-12)
-    assert str(df["log_time"].dtype) == "datetime64[ns, UTC]"
+    assert str(df["log_time"].dtype) == "datetime64[us, UTC]"
 
 
 def test_two_axes_go_into_one_file_with_an_axis_column(tmp_path, capsys):
