@@ -14,10 +14,10 @@ Columns, in this order: ``log`` (one file only), ``axis``, the tick schema
 (``bowdend.log.schema.FIELDS``, same names and types: uint64 ``tick`` … uint8 ``phase``),
 ``log_time`` (the MCAP log time, wall clock, as timestamp[us, UTC]: Spark reads µs timestamps
 and not ns ones without a legacy flag; the exact ns is ``t_ns`` + ``wall_minus_monotonic_ns`` of
-the ``bowdend/clock`` record), then the log's metadata as columns:
-``version``, ``controller_mode`` (the axis's; older logs: the mode in their ``controller``
-JSON) and ``period_s`` (s). The text columns are
-dictionary-encoded (a constant column costs a few bytes a row group). Every metadata record of
+the ``bowdend/clock`` record), then the log's metadata as columns: ``version``,
+``controller_mode`` (the axis's; older logs: the mode in their ``controller`` JSON) and
+``period_s`` (s). The text columns are dictionary-encoded (a constant column costs a few bytes
+a row group). Every metadata record of
 the log (the config text, the controller's parameters, the clock offsets) is in the file's
 key-value metadata under ``bowdend.metadata`` (JSON: record name -> {key: value}), the source
 file under ``bowdend.source``.
@@ -40,21 +40,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+import numpy as np
+
 from bowdend.errors import EXIT_DAMAGED, UsageError
 from bowdend.log.reader import TickTable
 from bowdend.log.schema import FIELDS
 from bowdend.log.sink import AXIS_METADATA_PREFIX, METADATA_NAME
 
-#: Columns before and after the tick schema's (``log`` only in a one-file export).
-LEAD_COLUMNS = ("log", "axis")
-TAIL_COLUMNS = ("log_time", "version", "controller_mode", "period_s")
 #: File key-value metadata keys.
 META_KEY = "bowdend.metadata"
 SOURCE_KEY = "bowdend.source"
 COMPRESSION = "zstd"
 #: Options that analyse or plot: --parquet exports and does nothing else.
 _NOT_WITH = (("compare", "--compare"), ("plot", "--plot"), ("csv", "--csv"), ("verify", "--verify"),
-             ("set", "--set"), ("plant", "--plant"), ("json", "--json"), ("window", "--window"))
+             ("set", "--set"), ("plant", "--plant"), ("json", "--json"), ("window", "--window"),
+             ("candump", "--candump"))
 _PART = re.compile(r"^(?P<root>.*)-(?P<n>\d{4})$")
 
 
@@ -84,7 +84,6 @@ class Written:
 
 # --- one log -> one arrow table ---------------------------------------------------------------
 
-_ARROW_TYPES = ("uint64", "int64", "float64", "uint32", "uint8")
 
 
 def _const(pa: Any, value: str | None, n: int) -> Any:
@@ -92,12 +91,7 @@ def _const(pa: Any, value: str | None, n: int) -> Any:
     typ = pa.dictionary(pa.int32(), pa.string())
     if value is None:
         return pa.nulls(n, type=typ)
-    return pa.DictionaryArray.from_arrays(pa.array(_zeros(n), type=pa.int32()), pa.array([value], pa.string()))
-
-
-def _zeros(n: int) -> Any:
-    import numpy as np
-    return np.zeros(n, dtype=np.int32)
+    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value], pa.string()))
 
 
 def _period(table: TickTable) -> float | None:
@@ -128,7 +122,6 @@ def schema(pa: Any, with_log: bool) -> Any:
 
 def axis_table(pa: Any, table: TickTable, log: str | None) -> Any:
     """The ticks of one axis as an Arrow table of :func:`schema` (numeric columns not copied)."""
-    import numpy as np
     n = len(table)
     meta = table.metadata.get(METADATA_NAME, {})
     arrays = [_const(pa, log, n)] if log is not None else []
