@@ -84,8 +84,6 @@ class Written:
 
 # --- one log -> one arrow table ---------------------------------------------------------------
 
-
-
 def _const(pa: Any, value: str | None, n: int) -> Any:
     """A dictionary-encoded column holding ``value`` (None: null) on every row."""
     typ = pa.dictionary(pa.int32(), pa.string())

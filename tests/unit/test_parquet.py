@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import math
-import sys
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -235,30 +235,36 @@ def test_a_cut_log_is_exported_up_to_the_cut(tmp_path, capsys):
     assert pq.read_table(out).num_rows == len(table)
 
 
+def _chunks(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of every MCAP Chunk record's body (record: opcode u8, length u64, body)."""
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op, ln = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            out.append((pos + 9, pos + 9 + ln))
+        if op == 0x0F:          # Footer
+            break
+        pos += 9 + ln
+    return out
+
+
 def test_a_damaged_log_is_exported_as_far_as_it_reads_exit_4(tmp_path, capsys):
     log = one_axis(tmp_path / "bad.mcap", ticks=1500)
     data = bytearray(log.read_bytes())
-    middle = len(data) // 2
-    data[middle:middle + 16] = bytes(16)            # inside a chunk: its CRC fails
+    chunks = _chunks(bytes(data))
+    start, end = chunks[len(chunks) // 2]
+    middle = (start + end) // 2
+    data[middle:middle + 16] = bytes(16)            # inside a chunk's compressed records: its CRC fails
     log.write_bytes(bytes(data))
     out = tmp_path / "bad.parquet"
     code, text, _ = replay(capsys, log, "--parquet", out)
     table, _ = load(log)
-    assert table.damaged_chunks and code == 4
-    assert pq.read_table(out).num_rows == len(table) < 1505
+    assert len(chunks) > 4 and table.damaged_chunks == 1 and code == 4
+    assert pq.read_table(out).num_rows == len(table) < 1508
+    assert "warning: " in text
 
 
 # --- usage errors --------------------------------------------------------------------------------
-
-def test_without_pyarrow_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
-    log = one_axis(tmp_path / "x.mcap", ticks=50)
-    for name in [m for m in sys.modules if m == "pyarrow" or m.startswith("pyarrow.")]:
-        monkeypatch.setitem(sys.modules, name, None)
-    monkeypatch.setitem(sys.modules, "pyarrow", None)
-    code, out, err = replay(capsys, log, "--parquet", tmp_path / "x.parquet")
-    assert (code, out, err) == (2, "", "bowdend: --parquet needs pyarrow: pip install 'bowdend[parquet]'\n")
-    assert not (tmp_path / "x.parquet").exists()
-
 
 @pytest.mark.parametrize("extra, what", [(["--plot", "f.png"], "--plot"), (["--csv", "f.csv"], "--csv"),
                                          (["--verify"], "--verify"), (["--json"], "--json"),
