@@ -166,8 +166,8 @@ def write_options(names: list[str]) -> dict[str, Any]:
     encoding = {n: "BYTE_STREAM_SPLIT" for n in names if kinds.get(n) == "float64"}
     encoding |= {n: "DELTA_BINARY_PACKED" for n in ("tick", "t_ns", "log_time") if n in names}
     dictionary = [n for n in names if n in ("log", "axis", "version", "controller_mode", "flags", "phase")]
-    return {"compression": COMPRESSION, "use_dictionary": dictionary, "column_encoding": encoding,
-            "write_statistics": True}
+    return {"version": "2.6", "compression": COMPRESSION, "use_dictionary": dictionary,
+            "column_encoding": encoding, "write_statistics": True}
 
 
 def _table(pa: Any, tables: list[TickTable], log: str | None, source: str) -> Any:

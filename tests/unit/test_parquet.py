@@ -293,5 +293,5 @@ def test_where_it_cannot_write_is_exit_2(tmp_path, capsys, runs):
 def test_run_names_and_partitions():
     assert parquet.partition(Path("/o"), "run 1/%") == Path("/o/log=run%201%2F%25")
     assert parquet.write_options(["tick", "error", "flags", "axis"]) == {
-        "compression": "zstd", "use_dictionary": ["flags", "axis"],
+        "version": "2.6", "compression": "zstd", "use_dictionary": ["flags", "axis"],
         "column_encoding": {"error": "BYTE_STREAM_SPLIT", "tick": "DELTA_BINARY_PACKED"}, "write_statistics": True}
