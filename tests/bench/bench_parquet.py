@@ -5,13 +5,15 @@ Run:  python -m tests.bench.bench_parquet [--ticks 3600000] [--logs 10] [--runs 
 
 Two inputs, written once to /tmp and reused: one log of --ticks ticks of bench_replay's
 synthetic 1 kHz run (bowdend_bench_parquet_<ticks>.mcap), and a folder of --logs runs of
---ticks/--logs ticks each (bowdend_bench_parquet_<logs>x<ticks>/). Medians of --runs runs, after one warm-up (pyarrow's
+--ticks/--logs ticks each (bowdend_bench_parquet_<logs>x<ticks>/). Medians of --runs runs, after one warm-up each (pyarrow's
 first call costs ~0.5 s once per process; the CLI row, one fresh process, includes it):
 
 - MCAP reader: ``bowdend.log.reader.read_ticks`` (the baseline), and ``bowdend.log.load.load``,
   which replay and the export read a log with (every chunk's CRC checked);
 - export: ``bowdend replay LOG --parquet`` / ``DIR --parquet`` as the command runs it (read the
-  MCAP, build the Arrow table, write zstd Parquet), ticks/s and the ratio to the reader's;
+  MCAP, build the Arrow table, write zstd Parquet), ticks/s and the ratio to the reader's (each
+  measurement runs back to back with the reader's, and the ratio is the median of the per-run
+  ratios, so a load that comes and goes on a shared machine hits both);
 - read back: the whole file with pyarrow and pandas, and the DuckDB SQL of docs/parquet.md
   (per-run RMSE over the dataset), against the same numbers from the MCAP logs with the reader
   and numpy;
@@ -82,14 +84,21 @@ def ensure_folder(n_logs: int, ticks: int, regen: bool) -> tuple[Path, list[Path
     return folder, want
 
 
-def timed(fn: Callable[[], Any], runs: int) -> float:
-    fn()                                    # warm-up: imports, page cache
-    out = []
+def paired(base: Callable[[], Any], other: Callable[[], Any], runs: int) -> tuple[float, float, float]:
+    """(median seconds of ``base``, of ``other``, median of the per-run ratio base/other): the two
+    run back to back each time, so a load that comes and goes on a shared machine hits both."""
+    base()
+    other()                                 # warm-up: imports, page cache
+    a, b = [], []
     for _ in range(runs):
         t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
+        base()
+        t1 = time.perf_counter()
+        other()
+        t2 = time.perf_counter()
+        a.append(t1 - t0)
+        b.append(t2 - t1)
+    return statistics.median(a), statistics.median(b), statistics.median(x / y for x, y in zip(a, b))
 
 
 def size(path: Path) -> int:
@@ -126,28 +135,26 @@ def main() -> None:
     OUT.mkdir(parents=True)
     n = args.ticks
 
-    rows: list[tuple[str, int, float, float | None]] = []     # (what, ticks, seconds, ratio to the reader)
-    read_one = timed(lambda: read_ticks(log), args.runs)
-    rows.append(("MCAP reader, one log", n, read_one, 1.0))
-    t = timed(lambda: load(log), args.runs)
-    rows.append(("  the same, CRCs checked (replay's load)", n, t, read_one / t))
-    t = timed(lambda: parquet.export_log(log, one), args.runs)
-    rows.append(("export one log (--parquet F)", n, t, read_one / t))
-    read_dir = timed(lambda: [read_ticks(f) for f in files], args.runs)
-    rows.append((f"MCAP reader, {len(files)} logs", n_dir, read_dir, 1.0))
-    t = timed(lambda: parquet.export_dir(folder, ds), args.runs)
-    rows.append((f"export {len(files)} logs (DIR --parquet D)", n_dir, t, read_dir / t))
-    t = timed(lambda: pq.read_table(one), args.runs)
-    rows.append(("pyarrow read_table, one file", n, t, read_one / t))
-    t = timed(lambda: pd.read_parquet(one), args.runs)
-    rows.append(("pandas read_parquet, one file", n, t, read_one / t))
-    t = timed(lambda: pd.read_parquet(ds), args.runs)
-    rows.append((f"pandas read_parquet, dataset of {len(files)}", n_dir, t, read_dir / t))
+    rows: list[tuple[str, int, float, float | None]] = []     # (what, ticks, seconds, reader's time / its time)
+
+    def compare(base: str, what: str, k: int, fa: Callable[[], Any], fb: Callable[[], Any]) -> None:
+        ta, tb, ratio = paired(fa, fb, args.runs)
+        rows.append((base, k, ta, None))
+        rows.append((what, k, tb, ratio))
+
+    read_one, read_dir = (lambda: read_ticks(log)), (lambda: [read_ticks(f) for f in files])
+    compare("MCAP reader, one log", "  export it (LOG --parquet F)", n, read_one,
+            lambda: parquet.export_log(log, one))
+    compare("MCAP reader, one log", "  load() (CRCs checked: replay, export)", n, read_one, lambda: load(log))
+    compare(f"MCAP reader, {len(files)} logs", "  export them (DIR --parquet D)", n_dir, read_dir,
+            lambda: parquet.export_dir(folder, ds))
+    compare("MCAP reader, one log", "  pyarrow read_table of its Parquet", n, read_one, lambda: pq.read_table(one))
+    compare("MCAP reader, one log", "  pandas read_parquet of its Parquet", n, read_one, lambda: pd.read_parquet(one))
+    compare(f"MCAP reader, {len(files)} logs", "  pandas read_parquet of the dataset", n_dir, read_dir,
+            lambda: pd.read_parquet(ds))
     sql = SQL.format(ds=ds)
-    mcap_sql = timed(lambda: mcap_rmse(files), args.runs)
-    rows.append(("per-run RMSE: MCAP reader + numpy", n_dir, mcap_sql, 1.0))
-    t = timed(lambda: duckdb.sql(sql).fetchall(), args.runs)
-    rows.append(("per-run RMSE: DuckDB SQL on the dataset", n_dir, t, mcap_sql / t))
+    compare("per-run RMSE: MCAP reader + numpy", "  DuckDB SQL on the dataset", n_dir, lambda: mcap_rmse(files),
+            lambda: duckdb.sql(sql).fetchall())
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "bowdend.cli", "replay", str(log), "--parquet", str(OUT / "cli.parquet")],
                        capture_output=True, text=True)
@@ -161,9 +168,11 @@ def main() -> None:
     loadavg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\nParquet vs the MCAP reader: {n:,} ticks ({n / 3.6e6:.2f} h at 1 kHz) in one log and in {len(files)} logs, "
           f"median of {args.runs}, {os.cpu_count()} CPUs, load average {loadavg:.2f} (the machine may be shared)")
-    print(f"{'':<44}{'ticks':>12}{'seconds':>10}{'ticks/s':>14}{'vs MCAP':>9}")
-    for what, k, s, ratio in rows:
-        print(f"{what:<44}{k:>12,}{s:>10.3f}{k / s:>14,.0f}{'' if ratio is None else f'{ratio:>8.2f}x':>9}")
+    print("(each indented row ran back to back with the row above it; 'rate vs above' = the median per-run ratio\n"
+          " of their times: >1 is faster than the MCAP reader)")
+    print(f"{'':<44}{'ticks':>12}{'seconds':>10}{'ticks/s':>14}{'rate vs above':>15}")
+    for what, k, sec, ratio in rows:
+        print(f"{what:<44}{k:>12,}{sec:>10.3f}{k / sec:>14,.0f}{'' if ratio is None else f'{ratio:.2f}x':>15}")
     print(f"\nbytes/tick: MCAP {size(log) / n:.1f}, Parquet file {size(one) / n:.1f}, "
           f"folder MCAP {sum(size(f) for f in files) / n_dir:.1f} -> dataset {size(ds) / n_dir:.1f}")
     print(f"DuckDB per-run RMSE == MCAP reader + numpy (rel 1e-12): {'yes' if agree else 'NO'}; "
