@@ -14,17 +14,52 @@ the GIL released.  Pacing switches itself off when ``t_ns`` is not on this proce
 from __future__ import annotations
 
 import collections
+import struct
 import time
-from typing import Any
+from typing import Any, Callable
 
 from bowdend.log import schema
-from bowdend.log.sink import McapSink
+from bowdend.log.sink import EVENT, TICK, McapSink
 
 # Pacing: the writer thread writes at most this many records between two loop ticks
 # per sub-batch, and finishes each sub-batch this long before the next loop deadline.
 _PACE_BATCH = 8
 _PACE_MARGIN_NS = 100_000
+# The log writer process (encoded records) keeps also out of the loop's spin before a deadline
+# (loop.spin_us, 200 µs by default, plus its wake-up).
+_LOOP_LEAD_NS = 250_000
 _TICK_FIELDS = len(schema.FIELDS)
+# Encoded records (the log writer process: (kind, CDR payload)): where a tick payload holds the
+# fields pacing reads. A tick of any axis has kind TICK in its low bits (bowdend.log.sink).
+_HDR = len(schema.CDR_HEADER)
+_TICK_T = struct.Struct("<Q")
+_I64 = struct.Struct("<q")
+_OFF_TICK = _HDR + schema.DTYPE.fields["tick"][1]
+_OFF_T = schema.T_NS_OFFSET
+_OFF_LATE = _HDR + schema.DTYPE.fields["wake_late_ns"][1]
+_OFF_STEP = _HDR + schema.DTYPE.fields["step_ns"][1]
+_TICK_SIZE = _HDR + schema.DTYPE.itemsize
+
+
+def tick_time(item: Any, encoded: bool) -> tuple[int, int] | None:
+    """(tick, t_ns) of a queued record (every record but an event starts with its tick and t_ns,
+    in a payload too), None for an event or a record too short to read."""
+    if encoded:
+        kind, data = item
+        if kind == EVENT or len(data) < _OFF_T + 8:
+            return None
+        return _TICK_T.unpack_from(data, _OFF_TICK)[0], _I64.unpack_from(data, _OFF_T)[0]
+    return int(item[0]), int(item[1])
+
+
+def late_step(item: Any, encoded: bool) -> int:
+    """wake_late_ns + step_ns of a tick record (-1 for any other record)."""
+    if encoded:
+        kind, data = item
+        if kind & 7 != TICK or len(data) != _TICK_SIZE:
+            return -1
+        return _I64.unpack_from(data, _OFF_LATE)[0] + _I64.unpack_from(data, _OFF_STEP)[0]
+    return int(item[13]) + int(item[14]) if len(item) == _TICK_FIELDS else -1
 
 class _PacedDrain:
     """The writer thread's drain of the queue, paced (a mixin of :class:`~bowdend.log.writer.TickLogWriter`,
@@ -39,6 +74,7 @@ class _PacedDrain:
     _chunk_cost_ns: int
     _dropped_thread: int
     _busy_ns: int
+    _t_ns: Callable[[Any], int | None]     # TickLogWriter's: the t_ns of a queued record
 
     def _drain(self, n: int, pace: bool) -> None:
         """Write the ``n`` oldest queued records, in small sub-batches when pacing."""
@@ -50,10 +86,11 @@ class _PacedDrain:
         write = sink.write_encoded if self.encoded else sink.write_iter
         if pace and n >= 2:  # the loop period, from the queued ticks (robust to skipped ticks)
             try:
-                a, b = q[0], q[-1]
-                dtick = b[0] - a[0]
-                if dtick > 0 and 0 < b[1] - a[1] < dtick * 10**9:
-                    self._period_ns = int((b[1] - a[1]) // dtick)
+                a, b = tick_time(q[0], self.encoded), tick_time(q[n - 1], self.encoded)
+                if a is not None and b is not None:
+                    dtick = b[0] - a[0]
+                    if dtick > 0 and 0 < b[1] - a[1] < dtick * 10**9:
+                        self._period_ns = int((b[1] - a[1]) // dtick)
             except Exception:  # malformed records are the sink's business (rejected)
                 pass
         left = n
@@ -107,17 +144,25 @@ class _PacedDrain:
         sleep = time.sleep
         period = self._period_ns
         need = k * self._rec_cost_ns + (self._chunk_cost_ns if finishing else 0) + _PACE_MARGIN_NS
+        if self.encoded:    # another process: its loop is already awake and spinning before the deadline
+            need += _LOOP_LEAD_NS
         if need > period - _PACE_MARGIN_NS:
             need = period - _PACE_MARGIN_NS  # can never fit: aim for right after write()
         now = mono()
         give_up = now + 3 * period
         while not self._stop:
             tail = q[-1]
-            t_last = tail[1]
+            t_last = self._t_ns(tail)
+            if t_last is None:
+                return
             since = now - t_last
             if since < 0 or since > 50 * period:
                 return  # not a live loop on our clock
             next_deadline = t_last + period
+            if self.encoded and now >= next_deadline:
+                # The log writer process: the loop's records come through the pipe in batches, so
+                # the newest may be several ticks old; its deadlines stay on the same grid.
+                next_deadline = t_last + (since // period + 1) * period
             if now + need <= next_deadline:
                 return
             if now >= give_up:
@@ -127,7 +172,7 @@ class _PacedDrain:
             if now < next_deadline:
                 # wake_late_ns + step_ns of the last tick (the tail may be another record: tension,
                 # setpoint, event, whose t_ns is its tick's too)
-                after = tail[13] + tail[14] if len(tail) == _TICK_FIELDS else -1
+                after = late_step(tail, self.encoded)
                 if not 0 <= after < period // 2:
                     after = period // 10
                 sleep((next_deadline - now + after + 20_000) * 1e-9)

@@ -270,7 +270,7 @@ def _child(stdin: IO[bytes], out: IO[str]) -> int:
     args = json.loads(stdin.readline())
     child.lower_priority(args.pop("sched", "normal"))
     try:
-        w = TickLogWriter(**args, pace=False, encoded=True)
+        w = TickLogWriter(**args, pace=True, encoded=True)
         w.start()
     except Exception as exc:  # noqa: BLE001 - reported to the daemon, which decides
         _say(out, error=f"cannot write the log {args.get('path')}: {exc}")

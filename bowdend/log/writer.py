@@ -110,9 +110,9 @@ class TickLogWriter(_PacedDrain):
         self.max_queue = int(max_queue)
         self.flush_interval = float(flush_interval)
         # encoded: the records come as CDR payloads (write_encoded; the log writer process),
-        # handed to the file as they are. Pacing reads records' fields, so it is off then.
+        # handed to the file as they are; pacing reads the few fields it needs from the payload.
         self.encoded = bool(encoded)
-        self.pace = bool(pace) and not self.encoded
+        self.pace = bool(pace)
         # Crash loss bound, rotation (a new file between two records: no tick is lost) and
         # retention (the oldest files matching retention_glob go once they exceed keep_bytes).
         self.max_chunk_age_ns = int(max_chunk_age_s * 1e9)
