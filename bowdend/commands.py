@@ -11,7 +11,7 @@ import sys
 from bowdend import config
 from bowdend.errors import UsageError
 from bowdend.signals import install as install_signals
-from bowdend.textfmt import counters, delay_line, estimate_cells, number, preview_cell, table
+from bowdend.textfmt import counters, delay_line, estimate_cells, number, preview_cell, step_line, table
 
 __all__ = ["change_key", "fmt_sci", "plain_text", "install_signals", "live_sinks", "load_config", "print_summary",
            "resolve_log_path", "summary_of_axes"]
@@ -42,8 +42,8 @@ def print_summary(result, out=sys.stdout) -> None:
         f"peak error       {fmt_sci(e.peak, ' rad')} (last half {fmt_sci(e.peak_last_half, ' rad')})",
         f"estimates        m={est.m:.4f} c_r={est.c_r:+.4f} c_l={est.c_l:+.4f} rad",
         *filter(None, [delay_line(getattr(result, "delay", None))]),
-        f"step_ns          p50 {result.step_ns_p50:.0f}, p99 {result.step_ns_p99:.0f} "
-        f"({result.prepared_ticks} of {result.running_ticks} tracking ticks prepared in the spin)",
+        step_line(result.step_ns_p50, result.step_ns_p99, result.rate_hz,
+                  f"{result.prepared_ticks} of {result.running_ticks} tracking ticks prepared in the spin"),
         f"drive idle       {'yes' if result.drive_idle else 'NO'}",
         f"log              {result.log_path or '(none)'}",
     ]
@@ -75,8 +75,9 @@ def summary_of_axes(result) -> list[str]:
         f"axes             {len(result.axes)} (errors and peak in rad, estimates in rad)",
         *table(["axis", "RMSE", "last half", "peak", "m", "c_r", "c_l", "preview", "reference", ""], rows),
         # the loop counts a prepared step per axis and tick
-        f"step_ns          p50 {result.step_ns_p50:.0f}, p99 {result.step_ns_p99:.0f} "
-        f"({result.prepared_ticks} of {result.running_ticks * len(result.axes)} axis steps prepared in the spin)",
+        step_line(result.step_ns_p50, result.step_ns_p99, result.rate_hz,
+                  f"{result.prepared_ticks} of {result.running_ticks * len(result.axes)} axis steps "
+                  "prepared in the spin"),
         f"drive idle       {'yes' if result.drive_idle else 'NO'}",
         f"log              {result.log_path or '(none)'}",
     ]

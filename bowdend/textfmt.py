@@ -14,6 +14,26 @@ def number(x: Any, spec: str = ".3e", unit: str = "") -> str:
     return format(x, spec) + unit
 
 
+def micros(ns: Any) -> str:
+    """A duration in ns as people read it: microseconds with the unit (``21.5 µs``), n/a if none."""
+    if ns is None or (isinstance(ns, float) and not math.isfinite(ns)):
+        return "n/a"
+    return f"{float(ns) / 1e3:.1f} µs"
+
+
+def rate(hz: Any) -> str:
+    """A loop rate: ``1000 Hz``, ``2.5 kHz`` above 1 kHz, n/a if unknown."""
+    if hz is None or not isinstance(hz, (int, float)) or not math.isfinite(hz) or hz <= 0:
+        return "n/a"
+    return f"{hz / 1e3:g} kHz" if hz > 1000 else f"{hz:g} Hz"
+
+
+def step_line(p50_ns: Any, p99_ns: Any, rate_hz: Any = None, more: str = "") -> str:
+    """The summary's, status's and replay's line of the loop's step time (wake to command sent)."""
+    at = f" at {rate(rate_hz)}" if rate(rate_hz) != "n/a" else ""
+    return f"step time        p50 {micros(p50_ns)}, p99 {micros(p99_ns)}{at}" + (f" ({more})" if more else "")
+
+
 def delay_line(delay: dict | None) -> str | None:
     """The preview line of the summary and of `bowdend status` (docs/control.md, Eqns 7, 14, 17)."""
     if not delay or delay.get("preview_s") is None:

@@ -26,6 +26,7 @@ RUNNING tick times the period, so skipped deadlines keep their place):
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -157,6 +158,7 @@ def cmd(args: Any) -> int:
         from bowdend.analysis import plots
         plots.save_compare(tables, [f"{Path(r['file']).name}{' ' + r['axis'] if 'axis' in r else ''} ({r['mode']})"
                                     for r in rows], args.plot)
+        print(f"wrote {args.plot} (comparison plot)", file=sys.stderr)
     if args.json:
         import json
         print(json.dumps(jsonable({"window_s": window, "factor": CONV_FACTOR, "rows": rows, "warnings": notes}),

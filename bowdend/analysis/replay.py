@@ -213,7 +213,9 @@ def _one(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = No
     if report["damaged"]:
         code = EXIT_DAMAGED
     if args.csv:
-        write_csv(table, output_path(args.csv, table.axis, several))
+        out = output_path(args.csv, table.axis, several)
+        write_csv(table, out)
+        _wrote(out, f"CSV, {len(table)} ticks")
     after = None
     if args.set or args.plant:
         from bowdend.analysis import whatif
@@ -222,8 +224,15 @@ def _one(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = No
         after = w
     if args.plot:
         from bowdend.analysis import plots
-        plots.save(table, output_path(args.plot, table.axis, several), whatif=after)
+        out = output_path(args.plot, table.axis, several)
+        plots.save(table, out, whatif=after)
+        _wrote(out, "plot")
     return report, code
+
+
+def _wrote(path: str | Path, what: str) -> None:
+    """Where a file went (stderr: stdout stays the report, JSON with --json)."""
+    print(f"wrote {path} ({what})", file=sys.stderr)
 
 
 def _log(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = None) -> list[tuple[dict[str, Any], int]]:

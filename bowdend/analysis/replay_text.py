@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from bowdend.log.reader import TickTable
+from bowdend.textfmt import micros, step_line
 from bowdend.textfmt import number as _f
 
 def damage_of(table: TickTable) -> list[dict[str, Any]]:
@@ -73,8 +74,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"tracking RMSE    {_f(r['rmse'], unit=' rad')} (last half {_f(r['rmse_last_half'], unit=' rad')})",
         f"peak error       {_f(r['peak'], unit=' rad')} (last half {_f(r['peak_last_half'], unit=' rad')})",
         f"estimates        m={_f(r['m'], '.4f')} c_r={_f(r['c_r'], '+.4f')} c_l={_f(r['c_l'], '+.4f')} rad (final)",
-        f"step_ns          p50 {_f(r['step_ns_p50'], '.0f')}, p99 {_f(r['step_ns_p99'], '.0f')} "
-        f"(wake late p50 {_f(r['wake_late_ns_p50'], '.0f')}, p99 {_f(r['wake_late_ns_p99'], '.0f')})",
+        step_line(r["step_ns_p50"], r["step_ns_p99"], 1.0 / r["period_s"] if r.get("period_s") else None,
+                  f"wake late p50 {micros(r['wake_late_ns_p50'])}, p99 {micros(r['wake_late_ns_p99'])}"),
         f"phases           {phases}; last record {r['last_phase']}",
         f"faults           {_fault_text(r)}",
         f"flags (tracking) stale motor {r['stale_motor_ticks']}, stale joint {r['stale_joint_ticks']}, "

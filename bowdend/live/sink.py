@@ -287,11 +287,13 @@ class LiveSink:
         self.close()
 
     def stats(self) -> dict[str, int]:
-        """written: ticks offered; published: sent to the server; dropped: the rest
-        (decimation, and frames a full pipe refused: pipe_full). With accept_setpoints also
-        the setpoint counters (received, malformed, ignored, limited, dropped)."""
-        written, published = self.written, self.published
-        out = {"written": written, "published": published, "dropped": max(0, written - published)}
+        """written: ticks offered; published: sent to the server; decimated: left out by design
+        (live.rate_hz below the loop's); dropped: lost, frames a full pipe refused (the server
+        process behind). With accept_setpoints also the setpoint counters (received, malformed,
+        ignored, limited, dropped)."""
+        written, published, lost = self.written, self.published, self.pipe_full
+        out = {"written": written, "published": published, "decimated": max(0, written - published - lost),
+               "dropped": lost}
         if self.accept_setpoints:
             out.update(setpoints_received=self.setpoints_received, setpoints_malformed=self.setpoints_malformed,
                        setpoints_ignored=self.setpoints_ignored, setpoints_limited=self.setpoints_limited,

@@ -43,6 +43,7 @@ class RunResult:
     receive_errors: int = 0
     frames_received: int = 0
     frames_handled: int = 0
+    rate_hz: float = NAN        # loop.rate_hz of the run
     step_ns_p50: float = NAN
     step_ns_p99: float = NAN
     wake_late_ns_p50: float = NAN

@@ -30,7 +30,7 @@ def status(d: Any) -> dict:
         "state": d.phase.name.lower(),
         "uptime_s": (d.clock() - d.started_ns) / 1e9 if d.started_ns else 0.0,
         "ticks": r.ticks, "running_ticks": r.running_ticks, "missed": d.ticker.missed,
-        "step_ns_p50": p50, "step_ns_p99": p99,
+        "step_ns_p50": p50, "step_ns_p99": p99, "loop_rate_hz": d.cfg.loop.rate_hz,
         "m": est.m, "c_r": est.c_r, "c_l": est.c_l,
         "rmse_10s": d.axis.rmse_10s(),
         "fault": r.fault, "log": d.writer.paths[-1] if d.writer else None,
@@ -84,6 +84,7 @@ def finish(d: Any) -> None:
     r.malformed, r.bus_errors, r.unknown_frames = t("malformed"), t("bus_errors"), t("unknown")
     r.send_errors, r.receive_errors = t("send_errors"), t("receive_errors")
     r.frames_received, r.frames_handled = t("received"), t("handled")
+    r.rate_hz = float(d.cfg.loop.rate_hz)
     n = min(r.ticks, STEP_RING)
     if n:
         r.step_ns_p50, r.step_ns_p99 = (float(x) for x in np.percentile(d._step_ring[:n], [50, 99]))

@@ -17,7 +17,7 @@ from bowdend.errors import DaemonError, UsageError
 from bowdend.service.pidfile import holder, pid_path
 from bowdend.service.paths import EXIT_OK, EXIT_FAULT, _not_running, socket_path
 from bowdend.service.start import cmd_start
-from bowdend.textfmt import counters, delay_line, estimate_cells, preview_cell, table
+from bowdend.textfmt import counters, delay_line, estimate_cells, preview_cell, step_line, table
 from bowdend.textfmt import number as _fmt
 
 
@@ -60,7 +60,7 @@ def format_status(reply: dict) -> str:
         + (f", session {st['session']}" if st.get("session", 1) != 1 else "") + ")",
         f"ticks            {st.get('ticks')} ({st.get('running_ticks')} tracking), "
         f"missed deadlines {st.get('missed')}",
-        f"step_ns          p50 {_fmt(st.get('step_ns_p50'), '.0f')}, p99 {_fmt(st.get('step_ns_p99'), '.0f')}",
+        step_line(st.get("step_ns_p50"), st.get("step_ns_p99"), st.get("loop_rate_hz")),
         *per_axis,
         f"faults           {st.get('fault') or 'none'}",
         f"log              {st.get('log') or '(none)'}",

@@ -14,7 +14,7 @@ from typing import Callable
 
 from bowdend.service.control_socket import NotRunning, request
 from bowdend.errors import DaemonError
-from bowdend.textfmt import delay_line, estimate_cells, preview_cell
+from bowdend.textfmt import delay_line, estimate_cells, micros, preview_cell
 from bowdend.textfmt import number as _f
 
 DEFAULT_INTERVAL_S = 0.25
@@ -40,7 +40,7 @@ def render(reply: dict | None, *, error: str | None = None, source: str = ""):
     table.add_row("rate", _f(rate, '.1f', ' Hz') if rate is not None else "n/a")
     missed = st.get("missed")
     table.add_row("missed deadlines", f"[{'red' if missed else 'green'}]{missed}[/]")
-    table.add_row("step_ns", f"p50 {_f(st.get('step_ns_p50'), '.0f')}  p99 {_f(st.get('step_ns_p99'), '.0f')}")
+    table.add_row("step time", f"p50 {micros(st.get('step_ns_p50'))}  p99 {micros(st.get('step_ns_p99'))}")
     axes = st.get("axes") if isinstance(st.get("axes"), list) else None
     if axes:
         for a in axes:          # one row per axis: the faulting one in red

@@ -143,7 +143,7 @@ def test_foxglove_client_receives_the_logged_records(tmp_path):
         running += rec.phase == Phase.RUNNING
     assert running >= 10          # the viewer saw the tracking, not just start-up
     stats = sink.stats()
-    assert stats["written"] == len(ticks) and stats["dropped"] > 0
+    assert stats["written"] == len(ticks) and stats["decimated"] > 0 and stats["dropped"] == 0
 
 
 def test_stalled_client_does_not_stop_the_loop(tmp_path):

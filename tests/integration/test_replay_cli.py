@@ -252,7 +252,7 @@ def test_report_matches_the_run_summary_numbers(logs, capsys):
     assert r["phases"]["running"] == len(e) and r["fault"] is False and r["last_phase"] == "stopping"
     code, text, _ = replay(capsys, logs["adaptive"])
     assert code == 0
-    for word in ("missed deadlines", "tracking RMSE", "last half", "estimates", "step_ns", "p99", "faults",
+    for word in ("missed deadlines", "tracking RMSE", "last half", "estimates", "step time", " µs", "p99", "faults",
                  "window"):
         assert word in text
 
@@ -285,8 +285,9 @@ def test_a_folder_gives_one_row_per_log(logs, tmp_path, capsys):
 def test_plot_and_csv(logs, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     png, csv = tmp_path / "fig.png", tmp_path / "ticks.csv"
-    code, _, _ = replay(capsys, logs["adaptive"], "--plot", png, "--csv", csv)
+    code, _, err = replay(capsys, logs["adaptive"], "--plot", png, "--csv", csv)
     assert code == 0
+    assert f"wrote {csv} (CSV, " in err and f"wrote {png} (plot)" in err      # says where it wrote
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 50_000
     header = csv.read_text().splitlines()[0]
     assert header.split(",") == list(FIELD_NAMES)

@@ -137,7 +137,7 @@ def _axis(name, rmse, fault=None, sp=None):
 
 
 def test_summary_of_two_axes_has_a_row_each_and_names_the_faulting_one():
-    r = RunResult(ticks=3000, running_ticks=2900, missed=2, step_ns_p50=40000, step_ns_p99=90000,
+    r = RunResult(ticks=3000, running_ticks=2900, missed=2, rate_hz=1000.0, step_ns_p50=40000, step_ns_p99=90000,
                   drive_idle=True, fault="axis knee: joint position 0.5000 rad outside safety.joint_limits",
                   fault_axis="knee", commanded=True)
     r.axes = [_axis("hip", 1e-3), _axis("knee", 2e-2, fault=r.fault, sp={"received": 5})]
@@ -150,7 +150,7 @@ def test_summary_of_two_axes_has_a_row_each_and_names_the_faulting_one():
         "  axis  RMSE       last half  peak       m       c_r      c_l      preview       reference",
         "  hip   1.000e-03  5.000e-04  2.000e-03  1.0000  +0.0500  -0.0400  12.5 ms auto  sine",
         "  knee  2.000e-02  1.000e-02  4.000e-02  1.0000  +0.0500  -0.0400  12.5 ms auto  sine       FAULT",
-        "step_ns          p50 40000, p99 90000 (0 of 5800 axis steps prepared in the spin)",
+        "step time        p50 40.0 µs, p99 90.0 µs at 1000 Hz (0 of 5800 axis steps prepared in the spin)",
         "drive idle       yes",
         "log              (none)",
         "setpoints        knee: received 5",

@@ -55,7 +55,7 @@ def test_watch_shows_the_status_and_the_rate(tmp_path):
     con = _console()
     assert watch(sock, interval=0.01, count=3, console=con) == 3
     out = con.file.getvalue()
-    for word in ("running", "pid 4242", "3000", "missed deadlines", "p99 87000", "m=1.0500",
+    for word in ("running", "pid 4242", "3000", "missed deadlines", "p99 87.0 µs", "m=1.0500",
                  "c_l=-0.0110", "3.200e-03 rad", "1000.0 Hz"):
         assert word in out, word
 
