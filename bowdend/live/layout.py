@@ -7,7 +7,7 @@ gives for one axis, which a test holds it to); for several axes each axis gets i
 reference-vs-joint, estimates and motor-vs-joint plots, and the tracking error of every axis
 shares one plot (one series per axis), so the cables can be compared at a glance.
 
-    python -m bowdend.live.layout -c CONFIG [-o FILE]      # the layout for that config's axes
+    bowdend layout -c CONFIG [-o FILE]      # the layout for that config's axes
 """
 
 from __future__ import annotations
@@ -117,25 +117,42 @@ def text(layout: dict[str, Any]) -> str:
     return json.dumps(layout, indent=2, ensure_ascii=False) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="Write the Foxglove layout for a config's axes.")
+def register(sub: Any) -> None:
+    """``bowdend layout [-c CONFIG] [-o FILE]`` (bowdend.cli's COMMAND_MODULES)."""
+    p = sub.add_parser("layout", help="write the Foxglove layout for a config's axes (live view and logs)",
+                       description="Write the Foxglove layout (Layouts -> Import from file) for a config's axes: "
+                                   "one column of plots per axis and the tracking error of every axis in one plot.")
+    _arguments(p)
+    p.set_defaults(func=_run)
+
+
+def _arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("-c", "--config", help="YAML config (default: the embedded simulated rig, one axis)")
     ap.add_argument("-o", "--output", help="file to write (default: stdout)")
-    args = ap.parse_args(argv)
+
+
+def _run(args: argparse.Namespace) -> int:
     from bowdend import config
-    from bowdend.errors import BowdendError
-    try:
-        cfg = config.load(args.config)
-    except BowdendError as exc:
-        print(f"bowdend: {exc}", file=sys.stderr)
-        return 2
+    from bowdend.errors import UsageError
+    cfg = config.load(args.config)          # a ConfigError is the CLI's: one line, exit 2
     out = text(build([a.name for a in cfg.axes] if cfg.multi else None))
-    if args.output:
+    if not args.output:
+        sys.stdout.write(out)
+        return 0
+    try:
         with open(args.output, "w", encoding="utf-8") as f:
             f.write(out)
-    else:
-        sys.stdout.write(out)
+    except OSError as exc:
+        raise UsageError(f"cannot write the layout to {args.output}: {exc.strerror or exc}") from None
+    print(f"wrote {args.output} (Foxglove layout, {len(cfg.axes)} {'axes' if len(cfg.axes) > 1 else 'axis'})",
+          file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bowdend.live.layout``: the same as ``bowdend layout``."""
+    from bowdend import cli
+    return cli.main(["layout", *(argv if argv is not None else sys.argv[1:])])
 
 
 if __name__ == "__main__":

@@ -279,6 +279,19 @@ def test_the_committed_layout_of_the_issues_example_is_the_built_one():
         (REPO / "config" / "foxglove-layout-hip-knee.json").read_text(encoding="utf-8")
 
 
+def test_bowdend_layout_writes_the_layout_of_a_configs_axes(tmp_path, capsys):
+    from bowdend import cli
+    out = tmp_path / "layout.json"
+    assert cli.main(["layout", "-c", str(REPO / "config" / "sim-two-axes.yaml"), "-o", str(out)]) == 0
+    assert out.read_text(encoding="utf-8") == layout.text(layout.build(["hip", "knee"]))
+    assert f"wrote {out} (Foxglove layout, 2 axes)" in capsys.readouterr().err
+    assert cli.main(["layout"]) == 0                                   # the embedded default: one axis
+    assert capsys.readouterr().out == (REPO / "config" / "foxglove-layout.json").read_text(encoding="utf-8")
+    assert cli.main(["layout", "-o", str(tmp_path / "no" / "dir" / "x.json")]) == 2
+    assert "cannot write the layout" in capsys.readouterr().err
+    assert cli.main(["layout", "-c", str(tmp_path / "missing.yaml")]) == 2
+
+
 class FoxSink:
     """A live sink accepting setpoints: per axis, what a Foxglove client published on its topic."""
     accept_setpoints = True
