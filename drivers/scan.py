@@ -19,6 +19,7 @@ Memory is bounded: every 11-bit id has one small entry (at most 2048), at most
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -56,7 +57,8 @@ CANOPEN_FUNCTIONS: dict[int, str] = {
 }
 BROADCAST_IDS = {cia301.NMT_ID: "NMT", cia301.SYNC_ID: "SYNC", 0x100: "TIME"}
 NMT_STATES = {int(s) for s in cia301.NmtState}
-AXIS_STATES = {int(s) for s in odrive.AxisState}
+# UNDEFINED (0) is a request value no running axis reports; a zero byte 4 is common in other frames.
+AXIS_STATES = {int(s) for s in odrive.AxisState} - {int(odrive.AxisState.UNDEFINED)}
 # ODrive nodes whose Get_Version id is NMT, SYNC or TIME: asked only once their heartbeat was heard.
 ODRIVE_UNSAFE_UNSEEN = frozenset({0, 4, 8})
 
@@ -71,6 +73,10 @@ class IdStats:
     boot_up: bool = False
 
 
+def _key(msg: can.Message) -> tuple[int, bool, bool, bytes]:
+    return msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, b"" if msg.is_remote_frame else bytes(msg.data)
+
+
 def _hex(can_id: int, extended: bool) -> str:
     return f"0x{can_id:08X}" if extended else f"0x{can_id:03X}"
 
@@ -83,10 +89,24 @@ class Tally:
     frames: int = 0
     error_frames: int = 0
     untracked: int = 0          # frames of 29-bit ids beyond MAX_EXTENDED
+    echoed: int = 0             # our own requests heard back (interfaces that loop them back)
     probed_canopen: set[int] = field(default_factory=set)
     probed_odrive: set[int] = field(default_factory=set)
+    _sent: Counter = field(default_factory=Counter)
+
+    def sent(self, msg: can.Message) -> None:
+        """A request we sent: one identical frame heard after it is its echo, not a node's."""
+        self._sent[_key(msg)] += 1
 
     def feed(self, msg: can.Message) -> None:
+        if self._sent:
+            k = _key(msg)
+            if self._sent[k] > 0:
+                self._sent[k] -= 1
+                if not self._sent[k]:
+                    del self._sent[k]
+                self.echoed += 1
+                return
         self.frames += 1
         if msg.is_error_frame:
             self.error_frames += 1
@@ -215,7 +235,7 @@ class Tally:
                 ids.append({"id": _hex(can_id, ext), "extended": ext, "frames": s.frames, "rtr": s.rtr,
                             "hz": round(s.frames / window, 3), "dlc": s.dlc, "owner": owner})
         return {"window_s": round(window_s, 6), "frames": self.frames, "error_frames": self.error_frames,
-                "untracked_frames": self.untracked, "nodes": nodes, "ids": ids}
+                "untracked_frames": self.untracked, "echoed": self.echoed, "nodes": nodes, "ids": ids}
 
     def owner(self, can_id: int, canopen: set[int], odrives: set[int]) -> str | None:
         """Whose frame an 11-bit id is, as far as the nodes heard tell; None: unknown."""

@@ -25,6 +25,7 @@ from bowdend.errors import EXIT_FAULT, EXIT_OK, BusError, UsageError
 
 SEND_GAP_S = 0.001      # between two requests: a SocketCAN tx queue holds 10 frames by default
 SEND_RETRIES = 5        # a full tx queue (ENOBUFS) is waited out this many times, 10 ms each
+MAX_ID_ROWS = 40        # the text lists the busiest ids (--json lists every one)
 _ABSENT = frozenset({errno.ENODEV, errno.ENXIO, errno.ENOENT, errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT})
 
 
@@ -112,6 +113,7 @@ class Listener:
             for attempt in range(SEND_RETRIES + 1):
                 try:
                     self.bus.send(frame, timeout=0.01)
+                    self.tally.sent(frame)      # recv runs on this thread: no echo comes before this
                     sent += 1
                     break
                 except (can.CanError, OSError) as exc:
@@ -209,9 +211,15 @@ def print_report(r: dict[str, Any], out: TextIO) -> None:
         lines += table(["protocol", "node", "state", "error", "heartbeat", "detail"], _node_rows(r["nodes"]))
     if r["ids"]:
         lines.append("ids")
+        shown = r["ids"]
+        if len(shown) > MAX_ID_ROWS:
+            busiest = sorted(shown, key=lambda i: -i["frames"])[:MAX_ID_ROWS]
+            shown = [i for i in shown if i in busiest]
         rows = [[i["id"], str(i["frames"]) + (f" ({i['rtr']} RTR)" if i["rtr"] else ""), f"{i['hz']:.3g} Hz",
-                 str(i["dlc"]), i["owner"] or "unknown"] for i in r["ids"]]
+                 str(i["dlc"]), i["owner"] or "unknown"] for i in shown]
         lines += table(["id", "frames", "rate", "dlc", "from"], rows)
+        if len(shown) < len(r["ids"]):
+            lines.append(f"  and {len(r['ids']) - len(shown)} more ids, fewer frames each (--json lists every one)")
     if r["untracked_frames"]:
         lines.append(f"  and {r['untracked_frames']} frames of more 29-bit ids than the {scanlib.MAX_EXTENDED} tracked")
     p = r.get("probes")

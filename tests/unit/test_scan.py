@@ -267,3 +267,23 @@ def test_no_data_frame_lands_on_a_command_of_an_odrive_heard():
     assert not [f for f in p.frames if f.arbitration_id >> 5 in (48, 56) and f.arbitration_id & 0x1F]
     assert sum("canopen" in s for s in p.skipped) == 31
 
+
+
+def test_our_own_requests_heard_back_are_no_nodes():
+    # udp_multicast (and SocketCAN with receive_own_messages) loops our frames back: the SDO request
+    # to node 1 (0x601) is ODrive node 48's heartbeat id with 8 bytes
+    t = scan.Tally()
+    p = scan.plan_probes(t)
+    for f in p.frames:
+        t.sent(f)
+    for f in p.frames:
+        t.feed(f)
+    r = t.report(1.0)
+    assert r["nodes"] == [] and r["ids"] == [] and r["echoed"] == len(p.frames) and r["frames"] == 0
+    t.feed(p.frames[0])            # the same frame again is somebody's
+    assert t.report(1.0)["frames"] == 1
+
+
+def test_axis_state_undefined_is_no_heartbeat():
+    r = tally_of(frame(0x021, bytes.fromhex("0000000000000000"))).report(1.0)
+    assert r["nodes"] == []

@@ -1,0 +1,76 @@
+"""`bowdend scan` in its own process against `bowdend sim` in another, over python-can's
+udp_multicast inside a private network namespace (no multicast leaves the machine): the bus
+taken from a config, as on a new rig. Without SYNC the simulated encoder sends no heartbeat after
+its boot-up, so only --active (its SDO answer) finds it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+# `scan` registered whether or not bowdend.cli's COMMAND_MODULES lists it yet
+SCAN = ("import sys; from bowdend import cli; m = 'bowdend.service.scan'; "
+        "cli.COMMAND_MODULES += () if m in cli.COMMAND_MODULES else (m,); sys.exit(cli.main(sys.argv[1:]))")
+
+
+def _netns_problem() -> str | None:
+    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "needs Linux with unshare and ip"
+    r = subprocess.run(["unshare", "-n", "true"], capture_output=True)
+    if r.returncode != 0:
+        return f"network namespaces not permitted here: {r.stderr.decode().strip()}"
+    try:
+        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
+    except ImportError:
+        return "msgpack not installed (pip install bowdend[udp])"
+    return None
+
+
+@pytest.mark.netns
+def test_scan_a_sim_in_another_process(tmp_path):
+    problem = _netns_problem()
+    if problem:
+        pytest.skip(problem)
+    cfg = tmp_path / "udp.yaml"
+    cfg.write_text(textwrap.dedent("""
+        can: {interface: udp_multicast, channel: 239.74.163.9, port: 43120}
+        sim: {enabled: false}
+    """))
+    py = sys.executable
+    script = textwrap.dedent(f"""
+        set -e
+        ip link set lo up
+        ip link set lo multicast on
+        ip route add 224.0.0.0/4 dev lo
+        {py} -m bowdend.cli sim -c {cfg} --duration 30 > {tmp_path}/sim.out 2>&1 &
+        sim=$!
+        sleep 1.5
+        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --json > {tmp_path}/passive.json
+        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --active --json > {tmp_path}/active.json
+        {py} -c "{SCAN}" scan --config {cfg} --duration 1 > {tmp_path}/text.out
+        kill -INT $sim
+        wait $sim
+    """)
+    p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    passive = json.loads((tmp_path / "passive.json").read_text())
+    active = json.loads((tmp_path / "active.json").read_text())
+    assert [b["bus"] for b in passive] == ["can"]
+
+    def nodes(r: dict) -> dict:
+        return {(n["protocol"], n["node_id"]): n for n in r["nodes"]}
+
+    drive = nodes(passive[0])[("odrive", 1)]
+    assert drive["axis_state"] == "IDLE" and drive["errors"] == [] and drive["heartbeat_hz"] > 2
+    assert ("canopen", 5) not in nodes(passive[0])         # no SYNC: no encoder heartbeat
+    found = nodes(active[0])
+    assert found[("canopen", 5)]["sdo_abort"].startswith("0x06010000")
+    assert found[("odrive", 1)]["version"]["fw"].startswith("0.6.")
+    assert set(found) == {("canopen", 5), ("odrive", 1)}
+    text = (tmp_path / "text.out").read_text()
+    assert text.startswith("bus can: ") and "ODrive    1     IDLE" in text
