@@ -156,13 +156,15 @@ class Tally:
                                                     is_extended_id=False))
             except MalformedFrame:
                 continue
-            if isinstance(r, sdo.UploadResponse) and r.index == DEVICE_TYPE and r.data is not None:
+            if not isinstance(r, (sdo.UploadResponse, sdo.Abort)) or (r.index, r.subindex) != (DEVICE_TYPE, 0):
+                continue        # not the answer to our request (0x580 + node is also ODrive 44-47's)
+            if isinstance(r, sdo.Abort):
+                out[node] = {"sdo_abort": f"0x{r.code:08X} ({r.name})"}
+            elif r.data is not None:
                 value = int.from_bytes(r.data, "little")
                 out[node] = {"device_type": f"0x{value:08X}", "profile": value & 0xFFFF}
-            elif isinstance(r, sdo.Abort):
-                out[node] = {"sdo_abort": f"0x{r.code:08X} ({r.name})"}
             else:
-                out[node] = {"sdo": type(r).__name__}
+                out[node] = {"device_type": None}       # a segmented upload started: the node is there
         return out
 
     def _canopen_owner(self, can_id: int, canopen: set[int]) -> str | None:
@@ -181,12 +183,15 @@ class Tally:
             out[node] = odrive.decode_heartbeat(can.Message(arbitration_id=can_id, data=s.data, is_extended_id=False))
         return out
 
-    def odrive_versions(self, known: set[int]) -> dict[int, odrive.Version]:
+    def odrive_versions(self, known: set[int], canopen: set[int]) -> dict[int, odrive.Version]:
+        """Get_Version answers of ODrives heard or asked, on ids no CANopen node heard owns (node << 5
+        is also the EMCY, PDO or SDO id of CANopen nodes 0x20, 0x40, 0x60)."""
         out = {}
         for node in sorted(known | self.probed_odrive):
             can_id = odrive.arbitration_id(node, odrive.Cmd.GET_VERSION)
             s = self._data(can_id)
-            if s is not None and s.dlc == 8 and can_id not in BROADCAST_IDS:
+            if (s is not None and s.dlc == 8 and s.data[7] in (0, 1) and can_id not in BROADCAST_IDS
+                    and not self._canopen_owner(can_id, canopen)):
                 out[node] = odrive.decode_version(can.Message(arbitration_id=can_id, data=s.data,
                                                               is_extended_id=False))
         return out
@@ -198,7 +203,7 @@ class Tally:
         sdo_answers = self.canopen_sdo(set(hb))
         canopen = set(hb) | set(sdo_answers)
         ohb = self.odrive_heartbeats(canopen)
-        versions = self.odrive_versions(set(ohb))
+        versions = self.odrive_versions(set(ohb), canopen)
         nodes: list[dict[str, Any]] = []
         for node in sorted(canopen):
             s = hb.get(node)

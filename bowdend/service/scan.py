@@ -179,8 +179,10 @@ def _node_rows(nodes: list[dict]) -> list[list[str]]:
             if n.get("boot_up_seen"):
                 state += " (boot-up seen)"
             detail = ""
-            if "device_type" in n:
+            if n.get("device_type"):
                 detail = f"device type {n['device_type']} (CiA {n['profile']})"
+            elif "device_type" in n:
+                detail = "answers SDO (segmented upload of 0x1000)"
             elif "sdo_abort" in n:
                 detail = f"answers SDO: abort {n['sdo_abort']}"
             rows.append(["CANopen", str(n["node_id"]), state, "", hz, detail])

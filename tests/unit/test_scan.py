@@ -287,3 +287,29 @@ def test_our_own_requests_heard_back_are_no_nodes():
 def test_axis_state_undefined_is_no_heartbeat():
     r = tally_of(frame(0x021, bytes.fromhex("0000000000000000"))).report(1.0)
     assert r["nodes"] == []
+
+
+def test_an_odrive_heartbeat_on_an_sdo_response_id_is_no_sdo_answer():
+    # 0x581 = CANopen node 1's SDO response = ODrive node 44's heartbeat; node 1 was asked (--active)
+    t = tally_of(frame(0x581, bytes.fromhex("0000000008000000")))
+    t.probed_canopen.add(1)
+    r = t.report(1.0)
+    assert [n for n in r["nodes"] if n["protocol"] == "canopen"] == []
+    assert node(r, "odrive", 44)["axis_state"] == "CLOSED_LOOP_CONTROL"
+
+
+def test_sdo_answer_of_another_object_is_not_ours():
+    t = tally_of(frame(0x585, bytes.fromhex("4318100104000000")))     # 0x1018:01 = 4 [S1]: someone else's read
+    t.probed_canopen.add(5)
+    assert t.report(1.0)["nodes"] == []
+
+
+def test_an_sdo_answer_on_a_get_version_id_belongs_to_the_canopen_node():
+    # 0x5A0 = CANopen node 0x20's SDO response = ODrive node 45's Get_Version: both were asked
+    t = tally_of(frame(0x5A0, bytes.fromhex("4300100092010200")))     # device type 0x00020192 (CiA 402)
+    t.probed_canopen.add(0x20)
+    t.probed_odrive.add(45)
+    r = t.report(1.0)
+    assert [(n["protocol"], n["node_id"]) for n in r["nodes"]] == [("canopen", 0x20)]
+    assert node(r, "canopen", 0x20)["profile"] == 402
+    assert by_id(r)["0x5A0"]["owner"] == "canopen 32 SDO response"

@@ -48,3 +48,20 @@ def test_a_flood_prints_the_busiest_ids_and_counts_the_rest():
 
 def test_nothing_heard():
     assert "  nothing heard\n" in text_of(scanlib.Tally())
+
+
+def test_sdo_answers_and_versions_in_words():
+    t = scanlib.Tally()
+    t.probed_canopen.update({1, 2, 3})
+    t.feed(can.Message(arbitration_id=0x581, data=bytes.fromhex("4300100092010200"), is_extended_id=False))
+    t.feed(can.Message(arbitration_id=0x582, data=bytes.fromhex("8000100000000206"), is_extended_id=False))
+    t.feed(can.Message(arbitration_id=0x583, data=bytes.fromhex("4100100010000000"), is_extended_id=False))
+    t.feed(can.Message(arbitration_id=0x021, data=bytes.fromhex("0000000001000000"), is_extended_id=False))
+    t.feed(can.Message(arbitration_id=0x020, data=bytes.fromhex("0205020000060B01"), is_extended_id=False))
+    text = text_of(t, probes={"sent": 188, "failed": 0, "skipped": ["odrive 0 Get_Version (its id is NMT; ...)"]})
+    rows = {tuple(line.split()[:2]): line for line in text.splitlines() if line.lstrip()[:1] in "CO"}
+    assert rows[("CANopen", "1")].split()[2:] == ["no", "heartbeat", "-", "device", "type", "0x00020192", "(CiA", "402)"]
+    assert "answers SDO: abort 0x06020000 (object does not exist" in rows[("CANopen", "2")]
+    assert rows[("CANopen", "3")].endswith("answers SDO (segmented upload of 0x1000)")
+    assert rows[("ODrive", "1")].endswith("procedure SUCCESS; fw 0.6.11 unreleased, hw 5.2.0")
+    assert "active: 188 requests sent, 0 failed, 1 not sent:\n  odrive 0 Get_Version" in text
