@@ -146,7 +146,7 @@ class Tally:
 
     def canopen_sdo(self, known: set[int]) -> dict[int, dict[str, Any]]:
         """SDO answers (0x580 + node) of nodes we asked or that send heartbeats."""
-        out = {}
+        out: dict[int, dict[str, Any]] = {}
         for node in sorted(known | self.probed_canopen):
             s = self._data(cia301.SDO_TX_BASE + node)
             if s is None or s.dlc != 8:
