@@ -3,8 +3,9 @@
 Listens for --duration seconds and lists CANopen nodes (heartbeat, NMT state), ODrive axes
 (heartbeat: axis state, error, procedure result) and every other id with its frame rate. With
 --active it also asks, half way through: SDO upload of 0x1000 (device type) to CANopen nodes
-1..127 and Get_Version to ODrive nodes 0..63, requests that read and change nothing (no NMT
-command is ever sent; drivers/scan.py says which ids are skipped and why).
+1..127 and Get_Version to ODrive nodes 0..63, requests that read and change nothing. No NMT
+command is ever sent, and no request goes to an id that an ODrive heard would take as a command
+(docs/cli.md, "bowdend scan"). The requests take ~0.4 s of a bus: not on a bus a loop runs on.
 
 Exit codes: 0 frames were heard; 1 nothing was heard (or the bus failed); 2 usage or config error.
 """
@@ -23,7 +24,9 @@ import can
 from bowdend.drivers import scan as scanlib
 from bowdend.errors import EXIT_FAULT, EXIT_OK, BusError, UsageError
 
-SEND_GAP_S = 0.001      # between two requests: a SocketCAN tx queue holds 10 frames by default
+# Between two requests: a SocketCAN tx queue holds 10 frames by default, and 188 requests 2 ms apart
+# take ~half of a 125 kbit/s bus for 0.4 s (a 1 Mbit/s bus: 7 %).
+SEND_GAP_S = 0.002
 SEND_RETRIES = 5        # a full tx queue (ENOBUFS) is waited out this many times, 10 ms each
 MAX_ID_ROWS = 40        # the text lists the busiest ids (--json lists every one)
 _ABSENT = frozenset({errno.ENODEV, errno.ENXIO, errno.ENOENT, errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT})
