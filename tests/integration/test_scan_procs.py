@@ -47,17 +47,20 @@ def test_scan_a_sim_in_another_process(tmp_path):
         ip link set lo up
         ip link set lo multicast on
         ip route add 224.0.0.0/4 dev lo
-        {py} -m bowdend.cli sim -c {cfg} --duration 30 > {tmp_path}/sim.out 2>&1 &
+        {py} -m bowdend.cli sim -c {cfg} --duration 60 > {tmp_path}/sim.out 2>&1 &
         sim=$!
-        sleep 1.5
-        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --json > {tmp_path}/passive.json
-        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --active --json > {tmp_path}/active.json
-        {py} -c "{SCAN}" scan --config {cfg} --duration 1 > {tmp_path}/text.out
+        for i in $(seq 100); do grep -q sim_start {tmp_path}/sim.out && break; sleep 0.1; done
+        sleep 0.5                   # its boot-up frame is gone by then
+        set +e
+        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --json > {tmp_path}/passive.json; echo $? > {tmp_path}/rc
+        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --active --json > {tmp_path}/active.json; echo $? >> {tmp_path}/rc
+        {py} -c "{SCAN}" scan --config {cfg} --duration 1 > {tmp_path}/text.out; echo $? >> {tmp_path}/rc
         kill -INT $sim
         wait $sim
     """)
     p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stdout + p.stderr
+    assert p.returncode == 0, p.stdout + p.stderr + (tmp_path / "sim.out").read_text()
+    assert (tmp_path / "rc").read_text().split() == ["0", "0", "0"]
     passive = json.loads((tmp_path / "passive.json").read_text())
     active = json.loads((tmp_path / "active.json").read_text())
     assert [b["bus"] for b in passive] == ["can"]
