@@ -72,6 +72,11 @@ class IdStats:
     data: bytes = b""
     boot_up: bool = False
 
+    def classic(self, n: int) -> bool:
+        """The last data frame is a classic frame of exactly ``n`` bytes (a DLC that disagrees with
+        the data, or a CAN FD frame, is none)."""
+        return self.dlc == n == len(self.data)
+
 
 def _key(msg: can.Message) -> tuple[int, bool, bool, bytes]:
     return msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, b"" if msg.is_remote_frame else bytes(msg.data)
@@ -127,7 +132,7 @@ class Tally:
             return
         s.dlc = msg.dlc
         s.data = bytes(msg.data[:8])
-        if s.dlc == 1 and s.data[:1] == b"\x00":
+        if s.classic(1) and s.data[0] == 0:
             s.boot_up = True
 
     # --- what the frames reveal -----------------------------------------------------------
@@ -140,7 +145,7 @@ class Tally:
         out = {}
         for node in range(1, 128):
             s = self._data(cia301.HEARTBEAT_BASE + node)
-            if s is not None and s.dlc == 1 and s.data[0] & 0x7F in NMT_STATES:
+            if s is not None and s.classic(1) and s.data[0] & 0x7F in NMT_STATES:
                 out[node] = s
         return out
 
@@ -149,7 +154,7 @@ class Tally:
         out: dict[int, dict[str, Any]] = {}
         for node in sorted(known | self.probed_canopen):
             s = self._data(cia301.SDO_TX_BASE + node)
-            if s is None or s.dlc != 8:
+            if s is None or not s.classic(8):
                 continue
             try:
                 r = sdo.decode_response(can.Message(arbitration_id=cia301.SDO_TX_BASE + node, data=s.data,
@@ -178,7 +183,7 @@ class Tally:
         for node in range(64):
             can_id = odrive.arbitration_id(node, odrive.Cmd.HEARTBEAT)
             s = self._data(can_id)
-            if s is None or s.dlc != 8 or s.data[4] not in AXIS_STATES or self._canopen_owner(can_id, canopen):
+            if s is None or not s.classic(8) or s.data[4] not in AXIS_STATES or self._canopen_owner(can_id, canopen):
                 continue
             out[node] = odrive.decode_heartbeat(can.Message(arbitration_id=can_id, data=s.data, is_extended_id=False))
         return out
@@ -190,7 +195,7 @@ class Tally:
         for node in sorted(known | self.probed_odrive):
             can_id = odrive.arbitration_id(node, odrive.Cmd.GET_VERSION)
             s = self._data(can_id)
-            if (s is not None and s.dlc == 8 and s.data[7] in (0, 1) and can_id not in BROADCAST_IDS
+            if (s is not None and s.classic(8) and s.data[7] in (0, 1) and can_id not in BROADCAST_IDS
                     and not self._canopen_owner(can_id, canopen)):
                 out[node] = odrive.decode_version(can.Message(arbitration_id=can_id, data=s.data,
                                                               is_extended_id=False))

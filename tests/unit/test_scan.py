@@ -313,3 +313,19 @@ def test_an_sdo_answer_on_a_get_version_id_belongs_to_the_canopen_node():
     assert [(n["protocol"], n["node_id"]) for n in r["nodes"]] == [("canopen", 0x20)]
     assert node(r, "canopen", 0x20)["profile"] == 402
     assert by_id(r)["0x5A0"]["owner"] == "canopen 32 SDO response"
+
+
+@pytest.mark.parametrize("msg", [
+    can.Message(arbitration_id=0x021, data=bytes.fromhex("0000"), dlc=8, is_extended_id=False),     # DLC > data
+    can.Message(arbitration_id=0x70B, data=b"", dlc=1, is_extended_id=False),
+    can.Message(arbitration_id=0x021, data=bytes.fromhex("0000000008000000") + bytes(56), is_fd=True,
+                is_extended_id=False),                                                                 # CAN FD
+    can.Message(arbitration_id=0x020, data=bytes(3), dlc=8, is_extended_id=False),
+    can.Message(arbitration_id=0x585, data=bytes.fromhex("43001000"), dlc=8, is_extended_id=False),
+])
+def test_frames_whose_dlc_and_data_disagree_reveal_nothing(msg):
+    t = tally_of(msg)
+    t.probed_canopen.update(range(1, 128))
+    t.probed_odrive.update(range(64))
+    r = t.report(1.0)
+    assert r["nodes"] == [] and r["ids"][0]["frames"] == 1
