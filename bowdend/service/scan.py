@@ -13,11 +13,14 @@ Exit codes: 0 frames were heard; 1 nothing was heard (or the bus failed); 2 usag
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import json
+import signal
 import sys
+import threading
 import time
-from typing import Any, TextIO
+from typing import Any, Iterator, TextIO
 
 import can
 
@@ -90,15 +93,17 @@ def open_bus(a: dict) -> can.BusABC:
 
 
 class Listener:
-    """Receives into a Tally until a deadline; a receive that raises is counted, never fatal."""
+    """Receives into a Tally until a deadline or a stop request; a receive that raises is
+    counted, never fatal."""
 
-    def __init__(self, bus: can.BusABC, tally: scanlib.Tally) -> None:
+    def __init__(self, bus: can.BusABC, tally: scanlib.Tally, stop: threading.Event | None = None) -> None:
         self.bus, self.tally = bus, tally
+        self.stop = stop or threading.Event()
         self.receive_errors = 0
         self.last_error: str | None = None
 
     def until(self, deadline: float) -> None:
-        while (left := deadline - time.monotonic()) > 0:
+        while (left := deadline - time.monotonic()) > 0 and not self.stop.is_set():
             try:
                 msg = self.bus.recv(timeout=min(left, 0.05))
             except (can.CanError, OSError, ValueError, TypeError) as exc:
@@ -113,6 +118,8 @@ class Listener:
         """Send each request, paced, draining the bus in between; (sent, failed)."""
         sent = failed = 0
         for frame in frames:
+            if self.stop.is_set():
+                break
             for attempt in range(SEND_RETRIES + 1):
                 try:
                     self.bus.send(frame, timeout=0.01)
@@ -129,10 +136,11 @@ class Listener:
         return sent, failed
 
 
-def scan_bus(bus: can.BusABC, duration: float, active: bool) -> dict[str, Any]:
-    """Listen on ``bus`` for ``duration`` s (asking half way through with ``active``): the report."""
+def scan_bus(bus: can.BusABC, duration: float, active: bool, stop: threading.Event | None = None) -> dict[str, Any]:
+    """Listen on ``bus`` for ``duration`` s (asking half way through with ``active``) or until
+    ``stop`` is set: the report of what was heard."""
     tally = scanlib.Tally()
-    listener = Listener(bus, tally)
+    listener = Listener(bus, tally, stop)
     start = time.monotonic()
     end = start + duration
     probes_info: dict[str, Any] | None = None
@@ -154,17 +162,44 @@ def scan_bus(bus: can.BusABC, duration: float, active: bool) -> dict[str, Any]:
     return report
 
 
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[list[str]]:
+    """Ctrl-C (SIGINT, SIGTERM, SIGHUP) ends the listening early and prints what was heard; the
+    handlers before are restored after (the main thread only: signals go there)."""
+    why: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield why
+        return
+
+    def handler(signum: int, _frame: object) -> None:
+        why.append(signal.Signals(signum).name)
+        stop.set()
+    sigs = [getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    old = {sig: signal.signal(sig, handler) for sig in sigs}
+    try:
+        yield why
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     buses = bus_args(args)
     results = []
-    for name, a in buses:
-        bus = open_bus(a)
-        try:
-            report = scan_bus(bus, args.duration, args.active)
-        finally:
-            bus.shutdown()
-        results.append({"bus": name, "args": {k: v for k, v in a.items() if isinstance(v, (str, int, float, bool))},
-                        **report})
+    stop = threading.Event()
+    with _stop_on_signals(stop) as why:
+        for name, a in buses:
+            if stop.is_set():
+                break
+            bus = open_bus(a)
+            try:
+                report = scan_bus(bus, args.duration, args.active, stop)
+            finally:
+                bus.shutdown()
+            if why:
+                report["interrupted"] = why[0]
+            results.append({"bus": name, "args": {k: v for k, v in a.items()
+                                                  if isinstance(v, (str, int, float, bool))}, **report})
     if args.json:
         print(json.dumps(results if args.config else results[0], indent=2))
     else:
@@ -207,7 +242,8 @@ def print_report(r: dict[str, Any], out: TextIO) -> None:
     from bowdend.textfmt import table
     lines = [f"bus {r['bus']}: {r['frames']} frames in {r['window_s']:.2f} s"
              + (f", {r['error_frames']} error frames" if r["error_frames"] else "")
-             + (f", {r['receive_errors']} receive errors ({r.get('last_error')})" if r["receive_errors"] else "")]
+             + (f", {r['receive_errors']} receive errors ({r.get('last_error')})" if r["receive_errors"] else "")
+             + (f" (stopped early by {r['interrupted']})" if r.get("interrupted") else "")]
     if not r["frames"]:
         hint = " (a virtual bus is heard only inside one process)" if r["args"].get("interface") == "virtual" else ""
         lines.append(f"  nothing heard{hint}")

@@ -77,3 +77,26 @@ def test_scan_a_sim_in_another_process(tmp_path):
     assert set(found) == {("canopen", 5), ("odrive", 1)}
     text = (tmp_path / "text.out").read_text()
     assert text.startswith("bus can: ") and "ODrive    1     IDLE" in text
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/status")
+def test_ctrl_c_ends_the_scan_early_with_what_was_heard():
+    import signal
+    import time
+    p = subprocess.Popen([sys.executable, "-c", SCAN, "scan", "-i", "virtual", "-c", "scan-sigint", "--duration", "60"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    status = f"/proc/{p.pid}/status"
+    deadline = time.monotonic() + 30
+    # listening once scan's handlers are in: SIGTERM (15) among the caught signals (Python itself
+    # catches SIGINT from the start, never SIGTERM)
+    while time.monotonic() < deadline and p.poll() is None:
+        caught = next(int(line.split()[1], 16) for line in open(status) if line.startswith("SigCgt:"))
+        if caught >> (signal.SIGTERM - 1) & 1:
+            break
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=20)
+    assert time.monotonic() - t0 < 5
+    assert p.returncode == 1 and "Traceback" not in err, err      # nothing heard on a virtual bus of its own
+    assert out.startswith("bus virtual:scan-sigint: 0 frames in ") and "(stopped early by SIGINT)" in out
