@@ -59,9 +59,9 @@ def bus_args(args: argparse.Namespace) -> list[tuple[str, dict]]:
         cfg = config.load(args.config)
         out: dict[str, tuple[str, dict]] = {}
         for ax in cfg.axes:
-            for where, a in (("can", bustopo.motor_args(ax.cfg)), ("joint.can", bustopo.joint_args(ax.cfg))):
+            for where, can_args in (("can", bustopo.motor_args(ax.cfg)), ("joint.can", bustopo.joint_args(ax.cfg))):
                 name = f"{ax.name}.{where}" if cfg.multi else where
-                out.setdefault(bustopo.bus_key(a), (name, dict(a)))
+                out.setdefault(bustopo.bus_key(can_args), (name, dict(can_args)))
         return list(out.values())
     if not args.interface:
         raise UsageError("scan needs -i/--interface (and -c/--channel), or --config FILE")
@@ -226,15 +226,15 @@ def _node_rows(nodes: list[dict]) -> list[list[str]]:
             rows.append(["CANopen", str(n["node_id"]), state, "", hz, detail])
         else:
             err = ", ".join(n.get("errors") or []) or ("none" if n.get("axis_state") else "")
-            detail = []
+            parts = []
             if n.get("axis_state"):
-                detail.append(f"procedure {n['procedure_result']}" + (", trajectory done" if n["trajectory_done"]
-                                                                        else ""))
+                parts.append(f"procedure {n['procedure_result']}" + (", trajectory done" if n["trajectory_done"]
+                                                                       else ""))
             if "version" in n:
                 v = n["version"]
-                detail.append(f"fw {v['fw']}{' unreleased' if v['unreleased'] else ''}, hw {v['hw']}")
+                parts.append(f"fw {v['fw']}{' unreleased' if v['unreleased'] else ''}, hw {v['hw']}")
             rows.append(["ODrive", str(n["node_id"]), n.get("axis_state") or "no heartbeat", err, hz,
-                         "; ".join(detail)])
+                         "; ".join(parts)])
     return rows
 
 
