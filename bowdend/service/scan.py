@@ -5,7 +5,7 @@ Listens for --duration seconds and lists CANopen nodes (heartbeat, NMT state), O
 --active it also asks, half way through: SDO upload of 0x1000 (device type) to CANopen nodes
 1..127 and Get_Version to ODrive nodes 0..63, requests that read and change nothing. No NMT
 command is ever sent, and no request goes to an id that an ODrive heard would take as a command
-(docs/cli.md, "bowdend scan"). The requests take ~0.4 s of a bus: not on a bus a loop runs on.
+(docs/cli.md, "bowdend scan"). The requests take ~0.6 s of a bus: not on a bus a loop runs on.
 
 Exit codes: 0 frames were heard; 1 nothing was heard (or the bus failed); 2 usage or config error.
 """
@@ -28,7 +28,7 @@ from bowdend.drivers import scan as scanlib
 from bowdend.errors import EXIT_FAULT, EXIT_OK, BusError, UsageError
 
 # Between two requests: a SocketCAN tx queue holds 10 frames by default, and 188 requests 2 ms apart
-# take ~half of a 125 kbit/s bus for 0.4 s (a 1 Mbit/s bus: 7 %).
+# (measured: 0.6 s for all 188) take at most half of a 125 kbit/s bus (a 1 Mbit/s bus: 7 %).
 SEND_GAP_S = 0.002
 SEND_RETRIES = 5        # a full tx queue (ENOBUFS) is waited out this many times, 10 ms each
 MAX_ID_ROWS = 40        # the text lists the busiest ids (--json lists every one)
