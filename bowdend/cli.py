@@ -22,7 +22,7 @@ from bowdend.errors import EXIT_FAULT, EXIT_OK, EXIT_USAGE, BowdendError, Config
 
 # Commands whose only effect is what they print: a reader that went away (`| head`) is a
 # clean end for them, exit 0.
-OUTPUT_ONLY = frozenset({"check-config", "replay", "status"})
+OUTPUT_ONLY = frozenset({"check-config", "replay", "status", "scan", "layout"})
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -145,7 +145,7 @@ COMMANDS = {"run": cmd_run, "sim": cmd_sim, "check-config": cmd_check_config}
 # parsers and sets `func` (args -> exit code) as their default. Imported lazily so a
 # missing optional dependency of one command never breaks the others.
 COMMAND_MODULES = ("bowdend.analysis.replay", "bowdend.analysis.identify", "bowdend.service.commands",
-                   "bowdend.service.send", "bowdend.live.layout")
+                   "bowdend.service.send", "bowdend.live.layout", "bowdend.service.scan")
 
 
 def _register_modules(parser: argparse.ArgumentParser) -> None:

@@ -151,8 +151,14 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m bowdend.live.layout``: the same as ``bowdend layout``."""
-    from bowdend import cli
-    return cli.main(["layout", *(argv if argv is not None else sys.argv[1:])])
+    from bowdend.errors import BowdendError
+    ap = argparse.ArgumentParser(prog="bowdend layout", description="Write the Foxglove layout for a config's axes.")
+    _arguments(ap)
+    try:
+        return _run(ap.parse_args(argv))
+    except BowdendError as exc:
+        print(f"bowdend: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
