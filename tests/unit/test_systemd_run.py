@@ -92,6 +92,11 @@ class Machine:
         unit = "\n".join(ln for ln in UNIT.read_text().splitlines() if "sys-subsystem-net-devices" not in ln)
         (units / "bowdend.service").write_text(unit + "\n")
         (units / "bowdend-fault.service").write_text(unit + "\n")
+        # the shipped unit whole, device lines included: can0 never appears here (no udev)
+        (units / "bowdend-nodev.service").write_text(UNIT.read_text())
+        (units / "bowdend-nodev.service.d").mkdir()
+        (units / "sys-subsystem-net-devices-can0.device.d").mkdir()
+        (units / "sys-subsystem-net-devices-can0.device.d" / "timeout.conf").write_text("[Unit]\nJobTimeoutSec=3s\n")
         py = "/opt/venv/bin/python"
         common = ("[Unit]\nDefaultDependencies=no\n[Service]\nEnvironment=LD_LIBRARY_PATH=/opt/py/lib\n"
                   "ExecStart=\n")
@@ -102,6 +107,7 @@ class Machine:
         (units / "bowdend-fault.service.d" / "test.conf").write_text(
             common + f"ExecStart={py} -m bowdend.cli start --foreground --socket-group bowdend "
             "--set sim.enabled=false --set safety.startup_timeout=0.5\n")
+        shutil.copy(units / "bowdend.service.d" / "test.conf", units / "bowdend-nodev.service.d" / "test.conf")
         (r / "probe.py").write_text(PROBE)
         control = ("import os, socket; open('/run/o-dev/fuse', 'rb').close(); "
                    "socket.socket(socket.AF_INET, socket.SOCK_DGRAM).close(); os.setuid(os.getuid()); "
@@ -294,6 +300,19 @@ def test_stop_is_the_safe_stop_and_its_events_are_in_the_journal_at_their_priori
     assert end and end[-1]["drive_idle"] is True
     logs = machine.run("sh", "-c", "ls /var/lib/bowdend/logs/*.mcap").stdout.split()
     assert logs
+
+
+def test_without_the_can_device_the_service_is_not_started(machine):
+    """BindsTo=/After= can0's device unit: while can0 does not exist the start waits for it
+    and fails as a dependency (here after the device job's 3 s timeout); bowdend never ran."""
+    p = machine.run("systemctl", "start", "bowdend-nodev.service", check=False, timeout=60)
+    assert p.returncode != 0
+    result = machine.run("systemctl", "show", "-p", "Result,ExecMainPID", "bowdend-nodev.service").stdout.split()
+    assert "ExecMainPID=0" in result, result
+    dev = machine.run("systemctl", "show", "-p", "ActiveState", "sys-subsystem-net-devices-can0.device").stdout
+    assert dev.strip() == "ActiveState=inactive"
+    j = machine.run("journalctl", "-u", "bowdend-nodev.service", "-o", "json", "--no-pager").stdout.splitlines()
+    assert not [e for e in j if json.loads(e).get("SYSLOG_IDENTIFIER") == "bowdend"]
 
 
 def test_journalctl_p_err_lists_the_fault_of_a_failing_service(machine):
