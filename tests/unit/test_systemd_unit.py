@@ -230,14 +230,60 @@ def test_every_call_of_a_real_run_is_in_the_filter(tmp_path):
                         "--log", str(tmp_path / "r.mcap")],
                        capture_output=True, text=True, timeout=180, cwd=tmp_path, stdin=subprocess.DEVNULL)
     assert p.returncode == 0, p.stderr[-2000:]
+    called = _traced(trace)
+    assert {"sched_setscheduler", "mlockall", "execve"} <= called
+    missing = called - allowed()
+    assert not missing, sorted(missing)
+
+
+def _traced(trace: Path) -> set[str]:
     called = set()
     for line in trace.read_text().splitlines():
         m = re.match(r"\d+\s+([a-z_0-9]+)\(", line)
         if m:
             called.add(m.group(1))
-    assert {"sched_setscheduler", "mlockall", "execve"} <= called
-    missing = called - allowed()
-    assert not missing, sorted(missing)
+    return called
+
+
+@needs_analyze
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace not installed")
+def test_every_call_of_the_service_is_in_the_filter():
+    """strace -f of `start --foreground` as the unit runs it (control socket with a group),
+    while a client asks status, sets a key and stops it."""
+    d = Path(tempfile.mkdtemp(prefix="bd-", dir="/tmp"))
+    sock = d / "b.sock"
+    group = grp.getgrgid(os.getgid()).gr_name
+    tracer = subprocess.Popen(["strace", "-f", "-qq", "-o", str(d / "trace"), *BOWDEND, "start", "--foreground",
+                               "--socket", str(sock), "--socket-group", group, "--log", str(d / "r.mcap"),
+                               "--set", "loop.priority=50", "--set", "loop.lock_memory=true",
+                               "--set", "safety.max_missed=1.0"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, cwd=d)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            s = subprocess.run([*BOWDEND, "status", "--json", "--socket", str(sock)], capture_output=True, text=True,
+                               timeout=60, cwd=REPO)
+            if s.returncode == 0 and json.loads(s.stdout)["status"].get("state") == "running":
+                break
+            assert tracer.poll() is None and time.monotonic() < deadline, s.stderr
+            time.sleep(0.2)
+        p = subprocess.run([*BOWDEND, "set", "--socket", str(sock), "reference.amplitude=0.1"], capture_output=True,
+                           text=True, timeout=60, cwd=REPO)
+        assert p.returncode == 0, p.stderr
+        p = subprocess.run([*BOWDEND, "stop", "--socket", str(sock)], capture_output=True, text=True, timeout=60,
+                           cwd=REPO)
+        assert p.returncode == 0 and "drive idle       yes" in p.stdout, p.stdout + p.stderr
+        assert tracer.wait(timeout=60) == 0
+        called = _traced(d / "trace")
+        assert {"accept4", "sched_setscheduler", "mlockall"} <= called and {"fchownat", "lchown"} & called, called
+        missing = called - allowed()
+        assert not missing, sorted(missing)
+    finally:
+        if tracer.poll() is None:       # a failed assertion: the daemon stopped, then its tracer
+            subprocess.run([*BOWDEND, "stop", "--socket", str(sock)], capture_output=True, timeout=60, cwd=REPO)
+            tracer.kill()
+            tracer.wait(timeout=10)
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def _filter_file(tmp: Path) -> Path:
