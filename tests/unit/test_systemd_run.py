@@ -42,10 +42,16 @@ def _can_run() -> str | None:
         return "the host runs systemd: a nested manager would share its cgroup tree"
     if "cgroup2" not in Path("/proc/filesystems").read_text():
         return "no cgroup2"
+    probe = subprocess.run(["unshare", "--pid", "--mount", "--fork", "sh", "-c",
+                            "mount -t tmpfs tmpfs /mnt && mount -t cgroup2 cgroup2 /mnt"],
+                           capture_output=True, timeout=30)
+    if probe.returncode != 0:          # a container without CAP_SYS_ADMIN, a seccomp'd runner
+        return f"cannot make PID/mount namespaces with cgroup2 here: {probe.stderr.decode().strip()}"
     return None
 
 
-pytestmark = pytest.mark.skipif(_can_run() is not None, reason=str(_can_run()))
+_WHY_NOT = _can_run()
+pytestmark = pytest.mark.skipif(_WHY_NOT is not None, reason=str(_WHY_NOT))
 
 PROBE = r'''
 import errno, json, os, socket, sys
