@@ -200,10 +200,10 @@ def _check_duration(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    events.configure()          # first: under the journal, even a usage error gets its priority
     parser = _parser()
     _register_modules(parser)
     args = parser.parse_args(argv)
-    events.configure()
     problem = _check_duration(args)
     if problem:
         print(f"bowdend: {problem}", file=sys.stderr)
