@@ -94,11 +94,14 @@ def _parse_one(data: dict, source: str, text: str, in_axes: bool = False) -> Con
         raise ConfigError(source, "axes", "an axis cannot hold axes")
     cfg = build(Config, data, source)
     from bowdend.drivers import registry
-    motor = dataclasses.replace(cfg.motor, settings=_protocol_settings(cfg.motor, registry.MOTORS, source, "motor"))
-    joint = dataclasses.replace(cfg.joint, settings=_protocol_settings(cfg.joint, registry.ENCODERS, source, "joint"))
+    sim = cfg.sim.enabled       # the protocols need their simulated nodes too (a plugin may bring none)
+    motor = dataclasses.replace(cfg.motor,
+                                settings=_protocol_settings(cfg.motor, registry.MOTORS, source, "motor", sim))
+    joint = dataclasses.replace(cfg.joint,
+                                settings=_protocol_settings(cfg.joint, registry.ENCODERS, source, "joint", sim))
     tension = cfg.tension
     if tension.protocol is not None:
-        settings = _protocol_settings(tension, registry.SENSORS, source, "tension")
+        settings = _protocol_settings(tension, registry.SENSORS, source, "tension", sim)
         tension = dataclasses.replace(tension, settings=settings)
     elif tension.extra:
         key = next(iter(tension.extra))

@@ -18,18 +18,30 @@ from bowdend.config_schema import EMBEDDED, Config
 from bowdend.errors import BowdendError, ConfigError
 
 
-def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: str) -> Any:
+def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: str, sim: bool = False) -> Any:
+    """The section's protocol settings, built from its extra keys by the protocol's SETTINGS
+    dataclass; ``sim``: the config runs the simulated rig, so the protocol needs a simulated
+    node too. A plugin that cannot be used is a ConfigError naming it (exit 2)."""
     from bowdend.drivers import registry
     from bowdend.drivers.base import settings_of
-    if section.protocol not in table:
+    name = section.protocol
+    if not registry.known(table, name):
         raise ConfigError(file, f"{prefix}.protocol",
-                          f"{_short(section.protocol)} is not one of {', '.join(table)}")
-    adapter = registry.load(table, section.protocol)
+                          f"{_short(name)} is not one of {', '.join(registry.names(table))}")
+    adapter = plugin_class(table, name, file, f"{prefix}.protocol")
+    plugin = name not in table
+    if sim:
+        sim_table = registry.SIM_OF[table.group]
+        if not registry.known(sim_table, name):
+            raise ConfigError(file, f"{prefix}.protocol",
+                              f"{registry.origin(table, name)} brings no simulated node (entry point group "
+                              f"{sim_table.group}): set sim.enabled false to run it on a real bus")
+        plugin_class(sim_table, name, file, f"{prefix}.protocol")
     ids = getattr(adapter, "NODE_IDS", None)
     node_id = getattr(section, "node_id", None)
     if ids is not None and node_id is not None and not ids[0] <= node_id <= ids[1]:
         raise ConfigError(file, f"{prefix}.node_id",
-                          f"{node_id} is outside the {section.protocol} node ids {ids[0]}..{ids[1]}")
+                          f"{node_id} is outside the {name} node ids {ids[0]}..{ids[1]}")
     settings_cls = settings_of(adapter)
     known = [f.name for f in dataclasses.fields(section)
              if not f.metadata.get("internal") and not f.metadata.get("extra")] + \
@@ -39,7 +51,7 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
             close = difflib.get_close_matches(str(key), known, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ConfigError(file, f"{prefix}.{key}",
-                              f"unknown key for protocol {section.protocol!r}{hint}")
+                              f"unknown key for protocol {name!r}{hint}")
     extra = dict(section.extra)
     base = Path(file).parent if file != EMBEDDED else Path.cwd()
     for key in getattr(settings_cls, "PATHS", ()):
@@ -52,6 +64,24 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
         raise
     except (BowdendError, ValueError, OSError) as exc:   # the protocol's own checks (files it reads)
         raise ConfigError(file, prefix, str(exc)) from None
+    except Exception as exc:
+        if not plugin:
+            raise       # a bug of bowdend's own: its traceback is wanted
+        raise ConfigError(file, prefix, f"{registry.origin(table, name)}: its settings "
+                          f"{settings_cls.__name__} failed: {type(exc).__name__}: {exc}") from None
+
+
+def plugin_class(table: Any, name: str, file: str, key: str) -> Any:
+    """registry.load as a ConfigError naming the plugin (the config's key ``key``) when the
+    plugin does not load, does not keep the contract, or nobody provides ``name``."""
+    from bowdend.drivers import registry
+    try:
+        return registry.load(table, name)
+    except KeyError:
+        raise ConfigError(file, key, f"{_short(name)} is not one of {', '.join(registry.names(table))} "
+                          f"(entry point group {table.group})") from None
+    except registry.PluginError as exc:
+        raise ConfigError(file, key, str(exc)) from None
 
 
 def _cross_checks(cfg: Config, file: str, in_axes: bool = False) -> None:

@@ -27,7 +27,7 @@ from bowdend.drivers import registry
 from bowdend.drivers.sim import plant as plant_mod
 from bowdend.drivers.base import JointEncoder, MotorDrive, SimTiming
 from bowdend.drivers.sim.rig import SimRig
-from bowdend.errors import BusError, ConfigError
+from bowdend.errors import BowdendError, BusError, ConfigError
 
 LIMIT_MARGIN_RAD, LIMIT_MARGIN_SHARE = 0.05, 0.05   # a stream's target: inside joint_limits by this
 EXTRAPOLATE_S = 0.02              # how long a stream's newest setpoint is extrapolated at most
@@ -141,23 +141,41 @@ def controller(cfg: Config, peak_velocity: float | None = None) -> modes.Control
         raise ConfigError(cfg.source, f"controller ({c.mode})", str(exc)) from None
 
 
+def _make(cfg: Config, table: registry.Table, name: str, key: str, *args: Any, **kwargs: Any) -> Any:
+    """The protocol's class built with ``args``: a plugin's class that does not load, or whose
+    constructor fails with anything but a BowdendError, is a ConfigError naming it (exit 2, no
+    traceback); a built-in class's bug keeps its traceback."""
+    from bowdend.config_checks import plugin_class
+    cls = plugin_class(table, name, cfg.source, key)
+    if name in table:
+        return cls(*args, **kwargs)
+    try:
+        return cls(*args, **kwargs)
+    except BowdendError:
+        raise
+    except Exception as exc:    # noqa: BLE001 - third-party constructors raise anything on bad input
+        raise ConfigError(cfg.source, key, f"{registry.origin(table, name)}: {cls.__name__}(...) failed: "
+                          f"{type(exc).__name__}: {exc}") from None
+
+
 def motor(cfg: Config) -> MotorDrive:
-    cls = registry.load(registry.MOTORS, cfg.motor.protocol)
-    return cls(cfg.motor.node_id, cfg.motor.rad_per_turn, cfg.motor.settings, period_s=cfg.period_s)
+    m = cfg.motor
+    return _make(cfg, registry.MOTORS, m.protocol, "motor.protocol", m.node_id, m.rad_per_turn, m.settings,
+                 period_s=cfg.period_s)
 
 
 def encoder(cfg: Config) -> JointEncoder:
     j = cfg.joint
-    cls = registry.load(registry.ENCODERS, j.protocol)
-    return cls(j.node_id, j.counts_per_rev, j.sign, j.offset_rad, j.settings, period_s=cfg.period_s)
+    return _make(cfg, registry.ENCODERS, j.protocol, "joint.protocol", j.node_id, j.counts_per_rev, j.sign,
+                 j.offset_rad, j.settings, period_s=cfg.period_s)
 
 
 def tension(cfg: Config):
-    """The tension sensor adapter (drivers.registry.SENSORS), or None when none is configured."""
+    """The tension sensor adapter (drivers.registry.SENSORS or a plugin's), or None when none is configured."""
     t = cfg.tension
     if t.protocol is None:
         return None
-    return registry.load(registry.SENSORS, t.protocol)(t.newton_per_unit, t.offset_n, t.settings)
+    return _make(cfg, registry.SENSORS, t.protocol, "tension.protocol", t.newton_per_unit, t.offset_n, t.settings)
 
 
 def frame_bits(dlc: int) -> int:
@@ -247,11 +265,12 @@ def sim_rig(cfg: Config, bus: can.BusABC, joint_bus: can.BusABC | None = None) -
     """The simulated nodes of the configured protocols, on ``bus``."""
     s, m, j = cfg.sim, cfg.motor, cfg.joint
     timing = SimTiming(s.motor_counts_per_turn, s.encoder_period_ms / 1e3, s.heartbeat_period_ms / 1e3)
-    motor_node = registry.load(registry.SIM_MOTORS, m.protocol)(m.node_id, m.rad_per_turn, m.settings, timing)
-    joint_node = registry.load(registry.SIM_ENCODERS, j.protocol)(j.node_id, j.counts_per_rev, j.sign,
-                                                                  j.settings, timing)
+    motor_node = _make(cfg, registry.SIM_MOTORS, m.protocol, "motor.protocol", m.node_id, m.rad_per_turn,
+                       m.settings, timing)
+    joint_node = _make(cfg, registry.SIM_ENCODERS, j.protocol, "joint.protocol", j.node_id, j.counts_per_rev,
+                       j.sign, j.settings, timing)
     t = cfg.tension
     tension_node = None if t.protocol is None else \
-        registry.load(registry.SIM_SENSORS, t.protocol)(t.newton_per_unit, t.offset_n, t.settings)
+        _make(cfg, registry.SIM_SENSORS, t.protocol, "tension.protocol", t.newton_per_unit, t.offset_n, t.settings)
     return SimRig(bus, cfg.period_s, plant_mod.params_from_mapping(s.plant), motor_node, joint_node,
                   joint_bus=joint_bus, tension=tension_node, tension_n_per_rad=s.tension_n_per_rad)
