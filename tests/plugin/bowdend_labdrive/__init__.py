@@ -1,0 +1,1 @@
+"""LabDrive: an example bowdend driver plugin (the wire table is in codec.py and README.md)."""
