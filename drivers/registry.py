@@ -55,7 +55,7 @@ ENCODERS = Table("bowdend.encoders", "JointEncoder", _ENCODER_METHODS, {
 })
 
 # Sensors of one SI quantity (tension: the cable tension input, newtons): ``value``, ``samples``.
-SENSORS = Table("bowdend.sensors", "sensor (see drivers.dbc.DbcSensor)", ("on_frame", "fault"), {
+SENSORS = Table("bowdend.sensors", "sensor (see drivers.dbc.DbcSensor)", ("on_frame", "fault", "bus_frames_per_tick"), {
     "dbc": ".dbc:DbcSensor",
 })
 

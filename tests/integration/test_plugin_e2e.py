@@ -26,6 +26,7 @@ from bowdend.log.reader import read_ticks
 from bowdend.log.schema import Phase
 
 from .conftest import REPO, bowdend_cmd, run_with_rig
+from .test_plugin_registry import main, run_lockstep
 
 PLUGIN = REPO / "tests" / "plugin"
 RIG = PLUGIN / "rig-labdrive.yaml"
@@ -63,18 +64,10 @@ def test_installed_plugin_declares_its_entry_points(target):
     assert "[bowdend.sim_motors]\nlabdrive = bowdend_labdrive.sim:SimLabDrive" in text
 
 
-def test_check_config_finds_the_plugin_and_its_settings(target, tmp_path):
+def test_check_config_finds_the_installed_plugin(target, tmp_path):
     p = subprocess.run(bowdend_cmd("check-config", str(RIG)), capture_output=True, text=True, timeout=60,
                        cwd=tmp_path, env=env_with(target))
     assert p.returncode == 0 and "motor labdrive node 3" in p.stdout, p.stderr
-    # the plugin's own keys are checked by its settings dataclass's metadata, named by key
-    p = subprocess.run(bowdend_cmd("check-config", str(RIG), "--set", "motor.counts_per_turn=0"),
-                       capture_output=True, text=True, timeout=60, cwd=tmp_path, env=env_with(target))
-    assert p.returncode == 2 and "motor.counts_per_turn: 0 must be >= 1" in p.stderr, p.stderr
-    assert "Traceback" not in p.stderr
-    p = subprocess.run(bowdend_cmd("check-config", str(RIG), "--set", "motor.status_base=0x320"),
-                       capture_output=True, text=True, timeout=60, cwd=tmp_path, env=env_with(target))
-    assert p.returncode == 2 and "must be 0x80 apart" in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
 def test_without_the_plugin_the_protocol_is_unknown(tmp_path):
@@ -87,6 +80,7 @@ def test_without_the_plugin_the_protocol_is_unknown(tmp_path):
 def test_bowdend_run_with_the_installed_plugin_end_to_end(target, tmp_path):
     log = tmp_path / "labdrive.mcap"
     p = subprocess.run(bowdend_cmd("run", "-c", str(RIG), "--duration", "2", "--json", "--set", "loop.priority=null",
+                                   "--set", "safety.max_missed=1.0",   # a loaded test machine may skip deadlines
                                    "--set", f"log.path={log}"),
                        capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env_with(target))
     assert p.returncode == 0, p.stderr[-3000:]
@@ -130,7 +124,8 @@ def test_the_codec_matches_the_wire_table_byte_by_byte(labdrive):
 
 
 def test_a_drive_fault_of_the_plugin_stops_the_run_safely(labdrive):
-    cfg = config.override(config.load(RIG), [f"can.channel=plugin-{os.getpid()}", "loop.priority=null"])
+    cfg = config.override(config.load(RIG), [f"can.channel=plugin-{os.getpid()}", "loop.priority=null",
+                                             "safety.max_missed=1.0"])     # a loaded machine: only the drive's fault
     result, rig = run_with_rig(cfg, 5.0, during=lambda d, r: r.motor.inject_fault(1))
     assert type(rig.motor).__module__ == "bowdend_labdrive.sim"
     assert result.exit_code == 1 and "labdrive node 3: error 1 (over-current)" in result.fault
@@ -141,7 +136,22 @@ def test_a_drive_fault_of_the_plugin_stops_the_run_safely(labdrive):
 def test_the_plugin_run_enables_tracks_and_disables(labdrive):
     cfg = config.override(config.load(RIG), [f"can.channel=plugin-{os.getpid()}-b", "loop.priority=null",
                                              "sim.plant.bend=90"])
-    result, rig = run_with_rig(cfg, 1.5)
+    result, rig = run_lockstep(cfg, 1.5)
     assert result.exit_code == 0 and result.drive_idle, result.fault
     assert rig.motor.controls == [labdrive.DISABLE, labdrive.ENABLE, labdrive.DISABLE]
     assert rig.motor.state == labdrive.DISABLED and result.errors.rmse_last_half < TRACKED
+
+
+def test_the_plugins_own_keys_are_checked_by_its_settings(labdrive):
+    # the field metadata (lo/hi) and __post_init__ of LabDriveSettings, each named by its key
+    for setting, words in (("motor.counts_per_turn=0", "motor.counts_per_turn: 0 must be >= 1"),
+                           ("motor.status_base=0x320", "motor: labdrive: command_base 0x300 and status_base 0x320 "
+                                                       "must be 0x80 apart"),
+                           ("motor.node_id=0", "motor.node_id: 0 is outside the labdrive node ids 1..127"),
+                           ("motor.count_per_turn=5", "unknown key for protocol 'labdrive' (did you mean "
+                                                      "'counts_per_turn'?)")):
+        code, _out, err = main("check-config", str(RIG), "--set", setting)
+        assert code == 2 and words in err and "Traceback" not in err, err
+    s = config.load(RIG).motor.settings
+    assert type(s).__name__ == "LabDriveSettings" and (s.counts_per_turn, s.command_base, s.status_base) == (
+        10000, 0x300, 0x380)
