@@ -25,18 +25,10 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
     from bowdend.drivers import registry
     from bowdend.drivers.base import settings_of
     name = section.protocol
-    if not registry.known(table, name):
-        raise ConfigError(file, f"{prefix}.protocol",
-                          f"{_short(name)} is not one of {', '.join(registry.names(table))}")
     adapter = plugin_class(table, name, file, f"{prefix}.protocol")
     plugin = name not in table
-    if sim:
-        sim_table = registry.SIM_OF[table.group]
-        if not registry.known(sim_table, name):
-            raise ConfigError(file, f"{prefix}.protocol",
-                              f"{registry.origin(table, name)} brings no simulated node (entry point group "
-                              f"{sim_table.group}): set sim.enabled false to run it on a real bus")
-        plugin_class(sim_table, name, file, f"{prefix}.protocol")
+    if sim and plugin:      # every built-in protocol has its simulated node (test_plugin_registry checks)
+        plugin_class(registry.SIM_OF[table.group], name, file, f"{prefix}.protocol", table)
     ids = getattr(adapter, "NODE_IDS", None)
     node_id = getattr(section, "node_id", None)
     if ids is not None and node_id is not None and not ids[0] <= node_id <= ids[1]:
@@ -71,15 +63,19 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
                           f"{settings_cls.__name__} failed: {type(exc).__name__}: {exc}") from None
 
 
-def plugin_class(table: Any, name: str, file: str, key: str) -> Any:
-    """registry.load as a ConfigError naming the plugin (the config's key ``key``) when the
-    plugin does not load, does not keep the contract, or nobody provides ``name``."""
+def plugin_class(table: Any, name: str, file: str, key: str, adapters: Any = None) -> Any:
+    """registry.load as a ConfigError (the config's key ``key``) naming the plugin when it does
+    not load or does not keep the contract, or listing the protocols there are when nobody
+    provides ``name``. ``adapters``: ``table`` is the simulated nodes of these adapters."""
     from bowdend.drivers import registry
     try:
         return registry.load(table, name)
     except KeyError:
-        raise ConfigError(file, key, f"{_short(name)} is not one of {', '.join(registry.names(table))} "
-                          f"(entry point group {table.group})") from None
+        if adapters is not None or table.group.startswith("bowdend.sim_"):
+            what = registry.origin(adapters, name) if adapters is not None else repr(name)
+            raise ConfigError(file, key, f"{what} brings no simulated node (entry point group {table.group}): "
+                              "set sim.enabled false to run it on a real bus") from None
+        raise ConfigError(file, key, f"{_short(name)} is not one of {', '.join(registry.names(table))}") from None
     except registry.PluginError as exc:
         raise ConfigError(file, key, str(exc)) from None
 

@@ -107,10 +107,6 @@ def names(table: Table) -> list[str]:
     return [*table, *sorted(_entry_points(table))]
 
 
-def known(table: Table, name: object) -> bool:
-    return isinstance(name, str) and (name in table or name in _entry_points(table))
-
-
 def origin(table: Table, name: str) -> str:
     """Where protocol ``name`` comes from, in words (built in, or which plugin)."""
     if name in table:

@@ -85,6 +85,9 @@ def test_every_built_in_class_keeps_the_contract_the_registry_checks_plugins_aga
         for name in table:
             registry.check(table, registry.load(table, name), name)     # raises if a list is wrong
     assert set(registry.SIM_OF) == {t.group for t in (registry.MOTORS, registry.ENCODERS, registry.SENSORS)}
+    for group, sim in registry.SIM_OF.items():      # config_checks relies on it: no sim check for these
+        adapters = next(t for t in registry.TABLES if t.group == group)
+        assert set(sim) == set(adapters), group
 
 
 def test_plugin_protocols_of_every_kind_run_on_the_sim_rig(install):
@@ -163,7 +166,7 @@ def test_a_plugin_without_a_simulated_node_needs_sim_off(install):
     code, out, err = main("check-config", "--set", "motor.protocol=realmit", "--set", "sim.enabled=false")
     assert code == 0 and "motor realmit" in out, err
     cfg = make_cfg("motor.protocol=realmit", "sim.enabled=false")
-    with pytest.raises(ConfigError, match="'realmit' is not one of .* \\(entry point group bowdend.sim_motors\\)"):
+    with pytest.raises(ConfigError, match="motor.protocol: 'realmit' brings no simulated node"):
         build.sim_rig(cfg, None)            # `bowdend sim` of such a config: exit 2 before any bus use
 
 
