@@ -75,7 +75,8 @@ def plugin_class(table: Any, name: str, file: str, key: str, adapters: Any = Non
             what = registry.origin(adapters, name) if adapters is not None else repr(name)
             raise ConfigError(file, key, f"{what} brings no simulated node (entry point group {table.group}): "
                               "set sim.enabled false to run it on a real bus") from None
-        raise ConfigError(file, key, f"{_short(name)} is not one of {', '.join(registry.names(table))}") from None
+        raise ConfigError(file, key, f"{_short(name)} is not one of {', '.join(registry.names(table))} (a plugin's "
+                          f"protocol needs its package installed: entry point group {table.group})") from None
     except registry.PluginError as exc:
         raise ConfigError(file, key, str(exc)) from None
 
