@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
@@ -126,3 +127,9 @@ class LabDrive(FramesAhead):
 
     def bus_frames_per_tick(self) -> tuple[int, ...]:
         return (8, 8)       # the command out, the status back
+
+
+if TYPE_CHECKING:   # never runs: `mypy bowdend_labdrive` checks the class against bowdend's contract
+    from bowdend.drivers.base import MotorDrive
+
+    _contract: type[MotorDrive] = LabDrive

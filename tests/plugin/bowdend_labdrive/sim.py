@@ -7,6 +7,8 @@ enabled, else wherever the motor is (``hold``). ``inject_fault`` puts the drive 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import can
 
 from bowdend.drivers.base import SimTiming
@@ -56,3 +58,9 @@ class SimLabDrive:
     def sample(self, t: float, motor_rad: float, motor_vel: float) -> list[can.Message]:
         return [codec.encode_status(self.status_id, round(motor_rad * self.counts_per_rad),
                                     motor_vel / self.rad_per_turn, self.state, self.error)]
+
+
+if TYPE_CHECKING:   # never runs: `mypy bowdend_labdrive` checks the class against bowdend's contract
+    from bowdend.drivers.base import SimMotorNode
+
+    _contract: type[SimMotorNode] = SimLabDrive
