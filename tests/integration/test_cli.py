@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import numpy as np
@@ -38,9 +39,25 @@ def test_sigint_is_a_clean_stop_with_a_complete_log(tmp_path):
     log = tmp_path / "sig.mcap"
     proc = subprocess.Popen(bowdend_cmd("run", "--log", str(log), "--json", "--set", "loop.priority=null"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    time.sleep(2.5)
+    # SIGINT once the loop runs (on a loaded machine the imports alone can take seconds)
+    lines: list[str] = []
+    started = threading.Event()
+
+    def follow() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if '"phase": "running"' in line:
+                started.set()
+    reader = threading.Thread(target=follow, daemon=True)
+    reader.start()
+    assert started.wait(60), "".join(lines)
+    time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    out = proc.stdout.read() if proc.stdout else ""
+    proc.wait(30)
+    reader.join(10)
+    err = "".join(lines)
     assert proc.returncode == 0, err
     import json
     summary = json.loads(out)
