@@ -1,6 +1,6 @@
 """A trajectory read from a file, as θ_d(t), θ̇_d(t) at any time: C² piecewise quintics.
 
-Built once (numpy/scipy), evaluated every tick in plain Python floats: one bisect over the
+Built once (numpy), evaluated every tick in plain Python floats: one bisect over the
 knots and a Horner polynomial, so a tick pays O(log n) and allocates nothing but floats.
 Every knot carries (θ, θ̇, θ̈) shared by the two segments that meet there, which is what makes
 the curve C² across knots, across the repeat seam and into the hold after the end.
@@ -16,7 +16,8 @@ from bisect import bisect_right
 from typing import Sequence
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+
+from bowdend.control.spline import knot_derivatives
 
 __all__ = ["MAX_ROWS", "Trajectory", "TrajectoryError", "fmt", "parse_csv", "parse_csv_lines"]
 
@@ -224,14 +225,14 @@ class Trajectory:
                 pp = np.append(pp, pp[0])
                 if vv is not None:
                     vv = np.append(vv, vv[0])
+        # The cubic spline's derivatives at the knots (control.spline: scipy's CubicSpline, in numpy)
         if vv is None:
-            spline = CubicSpline(tt, pp, bc_type="periodic" if repeat else "clamped")
-            vel, acc = spline(tt, 1), spline(tt, 2)
+            vel, acc = knot_derivatives(tt, pp, "periodic" if repeat else "clamped")
         else:
             vel = vv.copy()
             if not repeat:
                 vel[0] = vel[-1] = 0.0
-            acc = CubicSpline(tt, vel, bc_type="periodic" if repeat else "not-a-knot")(tt, 1)
+            acc = knot_derivatives(tt, vel, "periodic" if repeat else "not-a-knot")[0]
         if repeat:
             vel[-1], acc[-1] = vel[0], acc[0]       # exactly periodic: the seam's far end is the start
         else:
