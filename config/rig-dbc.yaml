@@ -1,6 +1,6 @@
 # A real rig with devices we have no module for, described by a DBC file (read by cantools):
-# a drive and a joint angle sensor. The example uses tests/data/bowden_rig.dbc (a path relative
-# to the working directory, so run it from the repository): point dbc at your own file.
+# a drive and a joint angle sensor. The example's DBC is bowden_rig.dbc beside this file (it
+# ships with it, so an installed copy checks too): point dbc at your own file.
 #   bowdend check-config config/rig-dbc.yaml
 #
 # cantools packs and scales the signals; the adapter only converts physical values:
@@ -18,7 +18,7 @@ loop: {rate_hz: 1000, spin_us: 200, priority: 50, cpus: [1], lock_memory: true}
 
 motor:
   protocol: dbc
-  dbc: ../tests/data/bowden_rig.dbc   # a relative path is read from this file's folder
+  dbc: bowden_rig.dbc              # a relative path is read from this file's folder
   feedback_message: DRIVE_FB       # message with the position feedback (cyclic from the drive)
   feedback_signal: ActualPosition  # its position signal (here degrees)
   command_message: DRIVE_CMD       # message we send every tick
@@ -38,7 +38,7 @@ motor:
 
 joint:
   protocol: dbc
-  dbc: ../tests/data/bowden_rig.dbc   # a relative path is read from this file's folder
+  dbc: bowden_rig.dbc              # a relative path is read from this file's folder
   position_message: JOINT_ENC
   position_signal: JointAngle
   counts_per_rev: 360              # signal units per revolution (degrees)

@@ -304,6 +304,8 @@ def _live(args: argparse.Namespace) -> tuple[Path, int]:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
+    from bowdend.extras import require
+    require("scipy", "analysis", "identify")    # before a sweep moves the rig, not after it
     code = 0
     if args.live:
         if args.file:

@@ -7,10 +7,20 @@ command (:mod:`bowdend.analysis.identify`, which re-exports every name here).
 from __future__ import annotations
 
 import math
+from types import ModuleType
 
 import numpy as np
 
+from bowdend.extras import require
+
 MAX_FIT_SAMPLES = 60_000   # longer logs are decimated for the backlash fit (the operator is rate independent)
+# scipy comes with bowdend[analysis]; these fits also make the what-if's plant (replay --set)
+FITS = "fitting the plant (identify, replay --set/--plant fit)"
+
+
+def _scipy(sub: str) -> ModuleType:
+    """scipy.<sub>, imported only when a fit runs (CLI start-up), or the one-line UsageError."""
+    return require(f"scipy.{sub}", "analysis", FITS)
 
 
 # --- signal helpers ---------------------------------------------------------------------
@@ -80,7 +90,7 @@ def drive_response(command: np.ndarray, d: float, a: float, x0: float) -> np.nda
     """motor(k) = motor(k−1) + a·(command(k − d) − motor(k−1)), motor(−1) = x0: a pure
     delay of ``d`` samples then the first-order lag of a drive's position loop,
     ``a = 1 − exp(−T/τ)`` (a = 1: no lag)."""
-    from scipy.signal import lfilter          # scipy is imported only when a fit runs (CLI start-up)
+    lfilter = _scipy("signal").lfilter
     u = delayed(command, d, before=x0)        # the drive held x0 before the first command
     return lfilter([a], [1.0, a - 1.0], u, zi=[(1.0 - a) * x0])[0]
 
@@ -94,7 +104,7 @@ def fit_motor_delay(command: np.ndarray, motor: np.ndarray, max_delay: float,
                     fresh: np.ndarray | None = None) -> tuple[float, float, float]:
     """(d samples, a, RMS residual) of motor ≈ drive_response(command, d, a); only the
     samples where ``fresh`` is true (a new motor sample arrived) count in the residual."""
-    from scipy.optimize import least_squares
+    least_squares = _scipy("optimize").least_squares
     ok = np.isfinite(command) & np.isfinite(motor)
     c, x = command[ok], motor[ok]
     use = np.ones(len(c), dtype=bool) if fresh is None else np.asarray(fresh, dtype=bool)[ok]
@@ -119,7 +129,7 @@ def fit_motor_delay(command: np.ndarray, motor: np.ndarray, max_delay: float,
 def fit_backlash(motor: np.ndarray, joint: np.ndarray,
                  max_delay: float) -> tuple[float, float, float, float, float]:
     """(m, c_r, c_l, d_j in samples, RMS residual) of joint(k) ≈ m·B(motor(k − d_j))."""
-    from scipy.optimize import least_squares
+    least_squares = _scipy("optimize").least_squares
     n = len(motor)
     step = max(1, math.ceil(n / MAX_FIT_SAMPLES))
     at = np.arange(0, n, step)

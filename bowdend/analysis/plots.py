@@ -15,15 +15,24 @@ from typing import Any
 
 import numpy as np
 
+from bowdend.extras import check as _check
+from bowdend.extras import require
 from bowdend.log.schema import Phase
 from bowdend.analysis.axes import is_multi
 from bowdend.analysis.verify import metadata_of, mode_label, period_s
 
 MAX_POINTS = 20_000     # per line; longer runs are decimated (min/max envelope for the error)
+NEEDS = ("matplotlib", "analysis", "replay --plot")     # module, extra, what (bowdend.extras)
+
+
+def check() -> None:
+    """A UsageError naming ``bowdend[analysis]`` if matplotlib is missing: for a command to
+    call before it reads a log, so the missing extra is said first, not after the analysis."""
+    _check(*NEEDS)
 
 
 def _mpl() -> Any:
-    import matplotlib
+    matplotlib = require(*NEEDS)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt

@@ -266,7 +266,10 @@ def identify_hysteresis(motor: "ArrayLike", joint: "ArrayLike", dt: float, max_l
     fit of ``bowdend identify``.
     """
     import numpy as np
-    from scipy.optimize import least_squares
+
+    from bowdend.extras import require
+    scipy_optimize = require("scipy.optimize", "analysis", "the hysteresis fit (identify --model hysteresis)")
+    least_squares = scipy_optimize.least_squares
 
     x_all = np.asarray(motor, dtype=np.float64)
     y_all = np.asarray(joint, dtype=np.float64)

@@ -76,7 +76,13 @@ def frames(stream):
 def serve(host: str, port: int, name: str, backlog: int, stdin, stdout,
           setpoint_max_hz: float | None = None, topics: list[str] | None = None,
           setpoint_topics: list[str] | None = None) -> int:
-    import foxglove
+    try:
+        import foxglove
+    except ModuleNotFoundError:     # the parent checks first (LiveSink.start); said on the first line anyway
+        from bowdend.extras import message
+        stdout.write(f"error {message('foxglove', 'live', 'its server process')}\n")
+        stdout.flush()
+        return 2
     ctx = foxglove.Context()
     # Kept referenced: if the Python object is collected the SDK stops advertising it.
     channels = [foxglove.Channel(

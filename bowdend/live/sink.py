@@ -44,7 +44,7 @@ import subprocess
 import threading
 import time
 
-from bowdend import child, events
+from bowdend import child, events, extras
 from bowdend.live import intake
 from bowdend.live.server import MAX_CHANNELS, header
 from bowdend.log import schema
@@ -56,6 +56,7 @@ DEFAULT_PORT = 8765
 # stops reading loses its oldest messages beyond this; memory stays bounded.
 BACKLOG = 128
 START_TIMEOUT_S = 20.0     # the server process imports the SDK and binds
+NEEDS = ("foxglove", "live", "the live view (run --live, live.enabled, live.accept_setpoints)")
 # Setpoints read from the server process, waiting for the loop: 1/4 s at the default cap of
 # 2 per tick at 1 kHz. A loop that does not poll loses the oldest (counted), memory bounded.
 SETPOINT_QUEUE = 512
@@ -225,7 +226,9 @@ class LiveSink:
     # --- lifecycle --------------------------------------------------------------------
 
     def start(self) -> LiveSink:
-        """Start the server process; raises OSError if the port is taken."""
+        """Start the server process; raises OSError if the port is taken, UsageError (naming
+        ``bowdend[live]``) if the Foxglove SDK is not installed: checked here, not in the child."""
+        extras.check(*NEEDS)
         log = events.get()
         if not is_loopback(self.host):
             log.warning("live_nonlocal_bind", host=self.host, port=self.requested_port,

@@ -14,17 +14,19 @@ from typing import Callable
 
 from bowdend.service.control_socket import NotRunning, request
 from bowdend.errors import DaemonError
+from bowdend.extras import require
 from bowdend.textfmt import delay_line, estimate_cells, preview_cell
 from bowdend.textfmt import number as _f
 
 DEFAULT_INTERVAL_S = 0.25
+NEEDS = ("rich", "watch", "status --watch")     # module, extra, what (bowdend.extras)
 
 
 
 
 def render(reply: dict | None, *, error: str | None = None, source: str = ""):
     """The dashboard for one status reply (a rich Table); `error` when the last poll failed."""
-    from rich.table import Table
+    Table = require("rich.table", *NEEDS[1:]).Table
     st = (reply or {}).get("status", {})
     table = Table(title=f"bowdend {source}".strip(), show_header=False, box=None, pad_edge=False)
     table.add_column("key", style="bold")
@@ -81,7 +83,7 @@ def watch(sock: str | Path, *, interval: float = DEFAULT_INTERVAL_S, timeout: fl
     """Refresh the dashboard every `interval` s until Ctrl-C, the daemon stops, or
     `count` polls. Returns the number of successful polls. A failed poll is shown and
     retried; a daemon that is gone ends the watch (NotRunning propagates if it never ran)."""
-    from rich.live import Live
+    Live = require("rich.live", *NEEDS[1:]).Live
     rate = _Rate()
     ok = 0
     polls = 0
