@@ -145,7 +145,7 @@ COMMANDS = {"run": cmd_run, "sim": cmd_sim, "check-config": cmd_check_config}
 # parsers and sets `func` (args -> exit code) as their default. Imported lazily so a
 # missing optional dependency of one command never breaks the others.
 COMMAND_MODULES = ("bowdend.analysis.replay", "bowdend.analysis.identify", "bowdend.service.commands",
-                   "bowdend.service.send")
+                   "bowdend.service.send", "bowdend.service.install")
 
 
 def _register_modules(parser: argparse.ArgumentParser) -> None:
