@@ -28,7 +28,7 @@ ALLOWED = {
 }
 BASE = {"bowdend", "bowdend.errors", "bowdend.events", "bowdend.config", "bowdend.config_build", "bowdend.yamlsafe",
         "bowdend.config_schema", "bowdend.config_checks", "bowdend.config_axes",
-        "bowdend.signals", "bowdend.child", "bowdend.configs", "bowdend.textfmt"}
+        "bowdend.signals", "bowdend.child", "bowdend.configs", "bowdend.textfmt", "bowdend.extras", "bowdend.systemd"}
 
 
 def module_files() -> dict[str, Path]:
