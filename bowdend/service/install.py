@@ -29,7 +29,7 @@ import yaml
 
 from bowdend.errors import EXIT_OK, UsageError
 
-UNITS = ("bowdend.service", "bowdend-can0.service")
+UNITS = ("bowdend.service", "bowdend@.service", "bowdend-can0.service")   # bowdend@IFACE: another interface
 NETWORK = "80-can0.network"
 SYSTEM_PATH = ("/usr/local/sbin", "/usr/local/bin", "/usr/sbin", "/usr/bin", "/sbin", "/bin")
 EXEC_DROP_IN = "10-exec.conf"
@@ -122,8 +122,8 @@ def plan(prefix: Path, drop_ins: list[str], networkd: bool, config: str | None,
         body = exec_drop_in((units / "bowdend.service").read_text(), command)
         if body is None:
             notes.append("warning: bowdend.service does not run /usr/bin/env bowdend: no ExecStart= drop-in written")
-        else:
-            items.append(Item(etc_units / "bowdend.service.d" / EXEC_DROP_IN, body))
+        else:       # the template runs the same ExecStart= (its [Service] is the unit's)
+            items += [Item(etc_units / f"{u}.d" / EXEC_DROP_IN, body) for u in ("bowdend.service", "bowdend@.service")]
             if command.startswith(("/home/", "/root/")):
                 notes.append(f"warning: {command.split()[0]} is under /home or /root, which the unit hides "
                              "(ProtectHome=yes): install bowdend under /opt or /usr/local")
