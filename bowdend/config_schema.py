@@ -243,6 +243,9 @@ class LogConfig:
     # a chunk flush may delay a tick by ms). idle: SCHED_IDLE, so a chunk flush never delays the
     # loop, but on a saturated machine it falls behind and a SIGKILL then loses what the daemon held.
     writer_sched: str = field(default="yield", metadata=_check(choices=("yield", "normal", "idle")))
+    # Every raw CAN frame the loop sends and receives, on /bowdend/can/<bus>/tx and /rx
+    # (can_msgs/msg/Frame; bowdend replay LOG --candump FILE exports them).
+    frames: bool = False
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@
     bowdend replay LOG.mcap --verify             re-run the controller on the logged inputs; exit 1
                                                  and name the first tick whose command differs
     bowdend replay LOG.mcap --csv out.csv        the tick table as CSV
+    bowdend replay LOG.mcap --candump out.log    the raw CAN frames (log.frames: true) as a candump -L log
     bowdend replay LOG.mcap --set controller.gamma=0.2 --plant fit|sim
                                                  what-if: close the loop offline on a plant model
     bowdend replay logs/                         every *.mcap in a folder, one row each
@@ -261,6 +262,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not args.path:
         raise UsageError("replay needs a log FILE or DIR (or --compare A.mcap B.mcap …)")
     target = Path(args.path)
+    if args.candump:
+        from bowdend.analysis import candump
+        if target.is_dir():
+            raise UsageError("--candump takes one log FILE, not a folder")
+        return candump.cmd(target, args.candump)
     if target.is_dir():
         if args.plot or args.csv or args.set or args.plant:
             raise UsageError("--plot, --csv, --set and --plant take one log FILE, not a folder")
@@ -312,6 +318,8 @@ def register(sub: Any) -> None:
     p.add_argument("--verify", action="store_true",
                    help="re-run the controller on the logged inputs and compare the commands bit for bit")
     p.add_argument("--csv", metavar="OUT.csv", help="export the tick table")
+    p.add_argument("--candump", metavar="OUT.log", help="export the raw CAN frames (a log of log.frames: true) "
+                   "as a candump -L log, in time order over every bus ('-': standard output)")
     p.add_argument("--axis", metavar="NAME", help="a log of several axes (axes: config): report only this axis "
                    "(default: every axis, one row each)")
     p.add_argument("--window", type=float, metavar="S", help="window for the per-window RMSE/peak (default: auto)")

@@ -9,7 +9,8 @@ class tests, no lookup by name.
 Pipe frame tag (one byte, daemon -> writer process): ``kind | axis << AXIS_SHIFT``, ``kind`` one
 of :mod:`bowdend.log.sink`'s TICK 0, TENSION 1, SETPOINT 2, EVENT 3, PREVIEW 4 (3 bits), plus
 DROPPED 7; events and DROPPED only with axis 0 (one channel, one counter). So an axis index
-fits in the other 5 bits: at most :data:`MAX_AXES` axes through the pipe. The tag is the
+fits in the other 5 bits: at most :data:`MAX_AXES` axes through the pipe. FRAMES 5 (log.frames)
+carries a bus index there instead: a batch of that bus's raw CAN frames (:mod:`bowdend.log.frames`). The tag is the
 payload's kind as :meth:`~bowdend.log.sink.McapSink.write_encoded` takes it: the child routes
 nothing itself.
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 import struct
 from typing import Any
 
+from bowdend.log import frames as can_frames
 from bowdend.log import schema
 from bowdend.log.events import EventError, pack_event
 from bowdend.log.sink import AXIS_SHIFT, EVENT, PREVIEW, SETPOINT, TENSION, TICK
@@ -39,9 +41,12 @@ _BODY_SIZE = {TICK: schema.PAYLOAD_SIZE, TENSION: schema.TENSION_PAYLOAD_SIZE, P
               SETPOINT: schema.SETPOINT_PAYLOAD_SIZE}
 #: Frame tag -> the kind handed to write_encoded, for the fixed-size payloads of every axis.
 FRAME_KIND: dict[bytes, int] = {tag(k, a): k | a << AXIS_SHIFT for a in range(MAX_AXES) for k in _BODY_SIZE}
-#: Frame tag -> bytes that follow it (an event's: its u32 length; then that many).
+#: Frame tag -> the kind of a batch of raw CAN frames of bus b (log.frames): ``FRAMES | b << AXIS_SHIFT``.
+FRAMES_KIND: dict[bytes, int] = {tag(can_frames.FRAMES, b): can_frames.FRAMES | b << AXIS_SHIFT
+                                 for b in range(can_frames.MAX_BUSES)}
+#: Frame tag -> bytes that follow it (an event's and a frames batch's: its u32 length; then that many).
 FRAME_SIZE: dict[bytes, int] = {**{t: _BODY_SIZE[k & 7] for t, k in FRAME_KIND.items()},
-                                EVENT_TAG: _U32.size, DROPPED_TAG: _U64.size}
+                                **{t: _U32.size for t in FRAMES_KIND}, EVENT_TAG: _U32.size, DROPPED_TAG: _U64.size}
 
 # What packing a record raises for a field out of range or of the wrong type: counted, skipped.
 UNPACKABLE = (struct.error, TypeError, ValueError, IndexError, OverflowError, AttributeError)
@@ -125,3 +130,54 @@ class ProcAxis:
         w._n_pending += 1
         if cls is _Event:
             w._urgent = True        # on its way at the next tick's first record
+
+
+class ThreadFrames:
+    """``TickLogWriter.frame_port(b)``: queues bus b's frames of a tick as one FrameBatch."""
+
+    __slots__ = ("_w", "_b", "_q", "_max")
+
+    def __init__(self, w: Any, b: int) -> None:
+        self._w, self._b, self._q, self._max = w, b, w._q, w.max_queue
+
+    def write(self, tick: int, t_ns: int, rx: list, tx: list) -> None:
+        """Pack what bus b received (``rx``) and sent (``tx``: (monotonic ns, frame)) since the
+        last call; never blocks, never raises (what cannot be packed is counted as rejected)."""
+        w = self._w
+        if not (w._accepting and len(self._q) < self._max):
+            w._dropped_loop += 1
+            return
+        try:
+            self._q.append(can_frames.FrameBatch(tick, t_ns, self._b, can_frames.pack(tick, t_ns, rx, tx)))
+        except UNPACKABLE:
+            w._rejected_loop += 1
+
+
+class ProcFrames:
+    """``ProcessLogWriter.frame_port(b)``: packs bus b's frames of a tick behind its tag and
+    length into the writer's batch, as :meth:`ProcAxis.write` packs a record."""
+
+    __slots__ = ("_w", "_tag")
+
+    def __init__(self, w: Any, b: int) -> None:
+        if not 0 <= b < can_frames.MAX_BUSES:
+            raise ValueError(f"the log writer process records at most {can_frames.MAX_BUSES} buses, got bus {b}")
+        self._w = w
+        self._tag = tag(can_frames.FRAMES, b)
+
+    def write(self, tick: int, t_ns: int, rx: list, tx: list) -> None:
+        """ThreadFrames.write's contract; a batch counts as one record of the pipe's batch."""
+        w = self._w
+        if w._fd is None:
+            w._dropped_here += 1
+            return
+        if w._n_pending and t_ns != w._pending_t and (w._n_pending >= w.batch or w._urgent):
+            w._flush()
+        w._pending_t = t_ns
+        try:
+            body = can_frames.pack(tick, t_ns, rx, tx)
+        except UNPACKABLE:
+            w._rejected_here += 1
+            return
+        w._pending += self._tag + _U32.pack(len(body)) + body
+        w._n_pending += 1

@@ -21,7 +21,9 @@ CDR payload, 1 + a /bowdend/tension payload, 4 + a /bowdend/preview payload, 2 +
 /bowdend/setpoint_in payload (each with axis k's index in the upper 5 bits for axis k's channel
 of a log of several axes), 3 + u32 length + that many bytes (an event: int64 t_ns + its JSON,
 :func:`bowdend.log.events.pack_event`; the batch holding it is handed over at once),
-7 + u64 count of records the daemon dropped (sent before closing). A batch larger than
+5 + u32 length + that many bytes (a batch of raw CAN frames of one bus, log.frames: the bus index in
+the upper 5 bits, :func:`bowdend.log.frames.pack`), 7 + u64 count of records the daemon dropped
+(sent before closing). A batch larger than
 PIPE_BUF (one with a large event) may go in several writes: the rest of a partly written
 batch goes first next time.
 Child → daemon, JSON lines: ``{"started": path}`` or ``{"error": ...}`` first, then
@@ -45,7 +47,8 @@ from typing import IO, Any
 from bowdend import child
 from bowdend.log.events import MAX_EVENT_BYTES
 from bowdend.log.jsonsafe import jsonable
-from bowdend.log.ports import DROPPED_TAG, EVENT_TAG, FRAME_KIND, FRAME_SIZE, ProcAxis
+from bowdend.log.frames import MAX_BATCH_BYTES, buses
+from bowdend.log.ports import DROPPED_TAG, EVENT_TAG, FRAME_KIND, FRAME_SIZE, FRAMES_KIND, ProcAxis, ProcFrames
 from bowdend.log.sink import EVENT, axis_list
 from bowdend.log.writer import TickLogWriter, WriterStats
 
@@ -84,9 +87,12 @@ class ProcessLogWriter:
         self.batch = BATCH
         self._ports = [ProcAxis(self, k, a) for k, a in enumerate(axes)]
         self.write = self._ports[0].write    # type: ignore[method-assign]
+        self.frames = buses(writer_kwargs.pop("frames", None))      # log.frames: the buses recorded
+        self._frame_ports = [ProcFrames(self, b) for b in range(len(self.frames))]
         # sched: the child's scheduling (log.writer_sched, bowdend.child.lower_priority)
         self._args = {"path": self.path, "metadata": metadata, "max_queue": max_queue, "sched": sched,
-                      "axes": [list(a) for a in axes], "multi": multi, "axis_metadata": axis_meta, **writer_kwargs}
+                      "axes": [list(a) for a in axes], "multi": multi, "axis_metadata": axis_meta,
+                      "frames": [list(b) for b in self.frames], **writer_kwargs}
         self._proc: subprocess.Popen | None = None
         self._fd: int | None = None
         self._pending = bytearray()
@@ -158,6 +164,12 @@ class ProcessLogWriter:
         if not 0 <= i < len(self._ports):
             raise IndexError(f"axis {i}: the log has {len(self._ports)} axes")
         return self._ports[i]
+
+    def frame_port(self, b: int) -> ProcFrames:
+        """The writer of bus ``b``'s raw frames (log.frames; TickLogWriter.frame_port's contract)."""
+        if not 0 <= b < len(self._frame_ports):
+            raise IndexError(f"bus {b}: the log records the frames of {len(self._frame_ports)} buses")
+        return self._frame_ports[b]
 
     def _flush(self) -> None:
         self._urgent = False
@@ -278,6 +290,7 @@ def _child(stdin: IO[bytes], out: IO[str]) -> int:
     _say(out, started=w.path)
     paths, reported_error = 1, False
     sizes, kinds = FRAME_SIZE, FRAME_KIND          # tag -> body size, tag -> kind (of its axis)
+    frames = FRAMES_KIND                           # tag -> kind of a raw frames batch (of its bus)
     read, put = stdin.read, w.write_encoded
     while True:
         tag = read(1)
@@ -296,6 +309,14 @@ def _child(stdin: IO[bytes], out: IO[str]) -> int:
             put(EVENT, body)
         elif tag in kinds:
             put(kinds[tag], body)
+        elif tag in frames:
+            (n,) = _U32.unpack(body)
+            if not n <= MAX_BATCH_BYTES:
+                break                              # not a frame the daemon writes: garbage
+            body = read(n)
+            if len(body) < n:
+                break
+            put(frames[tag], body)
         else:
             w.upstream_dropped += _U64.unpack(body)[0]
         if len(w.paths) != paths:

@@ -18,6 +18,7 @@ from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from bowdend import __version__
+from bowdend.log import frames as can_frames
 from bowdend.log import schema
 from bowdend.log.events import EVENT_SCHEMA_DATA, encode_event, unpack_event
 
@@ -28,11 +29,14 @@ _COMPRESSION = {
     "": CompressionType.NONE,
 }
 
-#: Kinds of an encoded payload given to :meth:`McapSink.write_encoded`.
+#: Kinds of an encoded payload given to :meth:`McapSink.write_encoded` (FRAMES: a batch of raw
+#: CAN frames of one bus, :mod:`bowdend.log.frames`; ``FRAMES | bus << AXIS_SHIFT``).
 TICK, TENSION, SETPOINT, EVENT, PREVIEW = 0, 1, 2, 3, 4
+FRAMES = can_frames.FRAMES
 #: The kind of a payload of axis k > 0 is ``kind | k << AXIS_SHIFT`` (events: one channel, EVENT).
 AXIS_SHIFT = 3
 _T_NS = struct.Struct("<q")
+_FrameBatch = can_frames.FrameBatch
 
 # What an encoder raises for a record it cannot encode (out of range, wrong type): counted, skipped.
 _UNENCODABLE = (struct.error, TypeError, ValueError, IndexError, OverflowError)
@@ -105,6 +109,7 @@ class McapSink:
         axes: Sequence[Any] | None = None,
         multi: bool = False,
         axis_metadata: Mapping[str, Mapping[str, str]] | None = None,
+        frames: Sequence[Sequence[str]] | None = None,
     ) -> None:
         self.stream = stream
         self.encode = encode
@@ -125,6 +130,9 @@ class McapSink:
         for a in axes:
             if axis_metadata and a.name in axis_metadata:
                 w.add_metadata(AXIS_METADATA_PREFIX + a.name, _check_metadata(axis_metadata[a.name]))
+        buses = can_frames.buses(frames)
+        if buses:
+            w.add_metadata(can_frames.METADATA_NAME, {b.name: b.can for b in buses})
         defs: list[Any] = []
         sids: dict[str, int] = {}
 
@@ -176,6 +184,15 @@ class McapSink:
             for routes in self.routes:
                 routes[schema.EventRecord] = (xch, encode_event)
             self._add_route(EVENT, xch)
+        # log.frames: per bus a tx and an rx channel of can_msgs/msg/Frame; a batch of kind
+        # FRAMES | bus << AXIS_SHIFT becomes one message per frame (_write_frames)
+        self.frame_routes: dict[int, tuple[int, int, bytes]] = {}
+        self.frames_written = 0
+        for i, b in enumerate(buses):
+            tx, rx = (channel(t, can_frames.SCHEMA_NAME, can_frames.SCHEMA_ENCODING, can_frames.SCHEMA_TEXT.encode(),
+                              can_frames.MESSAGE_ENCODING) for t in can_frames.topics(b.name))
+            self._seq[tx] = self._seq[rx] = 0
+            self.frame_routes[FRAMES | i << AXIS_SHIFT] = (tx, rx, can_frames.frame_id_prefix(b.name))
         self.extra = self.routes[0]
         self.tension_channel: int | None = self.extra_channels.get(TENSION)
         # mcap's Writer puts Schema and Channel records into the first chunk only: damage to that
@@ -223,6 +240,9 @@ class McapSink:
             if cls is tuple:            # (tick, t_ns, record, axis): a record of another axis
                 self._write_routed(rec)
                 continue
+            if cls is _FrameBatch:
+                self._write_frames(FRAMES | rec.bus << AXIS_SHIFT, rec.payload)
+                continue
             if extra and cls in extra:
                 self._write_extra(rec)
                 continue
@@ -261,6 +281,8 @@ class McapSink:
                 tick(data, t_ns, t)
             elif kind in chans:
                 self._add_extra(chans[kind], t, data)
+            elif kind in self.frame_routes:
+                self._write_frames(kind, data)
             else:
                 self._reject(ValueError(f"a payload of kind {kind} for a log without that channel"))
 
@@ -328,6 +350,26 @@ class McapSink:
         self.extra_written += 1
         self.extra_here += 1
         self.chunk_fill += 31 + len(data)
+
+    def _write_frames(self, kind: int, payload: bytes) -> None:
+        """A batch of one bus's raw frames: a can_msgs/msg/Frame message per frame (frames.expand)."""
+        route = self.frame_routes.get(kind)
+        try:
+            if route is None:
+                raise ValueError(f"a frames batch of bus {kind >> AXIS_SHIFT} for a log without it")
+            items = can_frames.expand(payload, self.offset_ns, *route)
+        except (ValueError, *_UNENCODABLE) as e:
+            self._reject(e)
+            return
+        seq, add = self._seq, self.mcap.add_message
+        for chan, t, msg in items:
+            s = seq[chan]
+            add(chan, t, msg, t, s & 0xFFFFFFFF)
+            seq[chan] = s + 1
+            self.chunk_fill += 31 + len(msg)
+        self.frames_written += len(items)
+        self.extra_written += 1         # one record of the queue (what the pacing and loss counts see)
+        self.extra_here += 1
 
     def finish(self) -> None:
         self.mcap.finish()

@@ -39,10 +39,11 @@ import threading
 import time
 from typing import Any, Mapping, Sequence
 
+from bowdend.log import frames as can_frames
 from bowdend.log import schema
 from bowdend.log.logfiles import LogPathError, apply_retention, open_log_file, part_path
 from bowdend.log.pacing import _PacedDrain
-from bowdend.log.ports import ThreadAxis
+from bowdend.log.ports import ThreadAxis, ThreadFrames
 from bowdend.log.sink import _COMPRESSION, _T_NS, EVENT, McapSink, _check_metadata, _clock_metadata, axis_list
 from bowdend.log.writelog import WriterStats, write_log
 
@@ -98,6 +99,7 @@ class TickLogWriter(_PacedDrain):
         axes: Sequence[Any] | None = None,
         multi: bool = False,
         axis_metadata: Mapping[str, Mapping[str, str]] | None = None,
+        frames: Sequence[Sequence[str]] | None = None,
     ) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -127,6 +129,8 @@ class TickLogWriter(_PacedDrain):
         self.multi = bool(multi)
         self.axis_metadata = {k: _check_metadata(v) for k, v in (axis_metadata or {}).items()}
         self.tension, self.setpoints, self.preview = self.axes[0][1:]
+        # log.frames: the buses whose raw frames this log records (writer.frame_port(i) logs bus i's)
+        self.frames = can_frames.buses(frames)
         self.paths: list[str] = [self.path]
         self.removed: list[str] = []
         self._period_ns = 1_000_000  # re-estimated from the records' tick and t_ns
@@ -152,8 +156,10 @@ class TickLogWriter(_PacedDrain):
         self._last_t: int | None = None   # t_ns of the tick the last batch ended in (rotation)
         self._written_before = 0   # records in files already rotated out
         self._rejected_before = 0  # records rejected by the sinks of those files
+        self._rejected_loop = 0    # frame batches the loop thread could not pack (log.frames)
         # writer.axis(k): axis 0 is this writer, the others queue their records tagged (bowdend.log.ports)
         self._ports: list[Any] = [self] + [ThreadAxis(self, k) for k in range(1, len(self.axes))]
+        self._frame_ports = [ThreadFrames(self, i) for i in range(len(self.frames))]
 
     # ------------------------------------------------------------------ loop side
     def write(self, rec: schema.TickRecord | schema.TensionRecord | schema.PreviewRecord | schema.SetpointRecord
@@ -173,6 +179,13 @@ class TickLogWriter(_PacedDrain):
         if not 0 <= i < len(self._ports):
             raise IndexError(f"axis {i}: the log has {len(self._ports)} axes")
         return self._ports[i]
+
+    def frame_port(self, i: int) -> ThreadFrames:
+        """The writer of bus ``i``'s raw frames (``write(tick, t_ns, rx, tx)``: O(frames), never
+        blocks, never raises). IndexError for a bus the log does not record."""
+        if not 0 <= i < len(self._frame_ports):
+            raise IndexError(f"bus {i}: the log records the frames of {len(self._frame_ports)} buses")
+        return self._frame_ports[i]
 
     def write_encoded(self, kind: int, payload: bytes) -> None:
         """Queue one encoded payload (``kind``: :data:`bowdend.log.sink.TICK`, ``TENSION``,
@@ -197,7 +210,7 @@ class TickLogWriter(_PacedDrain):
     def rejected(self) -> int:
         """Records that could not be encoded (a field out of range, an event that is not JSON,
         a record of a channel this log does not have), all files so far."""
-        return self._rejected_before + (self._sink.rejected if self._sink else 0)
+        return self._rejected_before + self._rejected_loop + (self._sink.rejected if self._sink else 0)
 
     @property
     def dropped(self) -> int:
@@ -239,6 +252,7 @@ class TickLogWriter(_PacedDrain):
                 axes=self.axes,
                 multi=self.multi,
                 axis_metadata=self.axis_metadata,
+                frames=self.frames,
             )
             f.flush()  # header + metadata reach the OS now: fail here, not in the thread
         except BaseException:

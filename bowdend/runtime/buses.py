@@ -1,9 +1,12 @@
 """The loop's buses: one FrameIO per CAN bus the axes name (bowdend.runtime.bustopo), the
-routes of every axis on it, each axis's outgoing frames, and the SYNC each bus gets per tick."""
+routes of every axis on it, each axis's outgoing frames, and the SYNC each bus gets per tick.
+With log.frames every bus is tapped (canio.FrameTap) and each tick's frames go to the log."""
 
 from __future__ import annotations
 
 import collections
+import json
+import re
 from typing import Any
 
 import can
@@ -12,7 +15,8 @@ from bowdend.config import Config
 from bowdend.drivers import cia301
 from bowdend.drivers.base import EXTENDED
 from bowdend.runtime.bustopo import bus_key, joint_args, motor_args
-from bowdend.runtime.canio import FrameIO
+from bowdend.log.frames import MAX_PENDING, FrameBus
+from bowdend.runtime.canio import FrameIO, FrameTap
 
 
 class Buses:
@@ -64,6 +68,48 @@ class Buses:
             ax.tx, ax.jtx, ax.motor_bus = self.outs[index[mk]], self.jouts[index[jk]], self.bus_of[mk]
         self.motor_io = self.ios[index[axes[0].bus_keys[0]]]
         self.shared = len(self.ios) == 1
+        self.keys, self._args, self._axes = keys, args, axes
+        self.taps: list[FrameTap] = []
+        self._frame_log: list[tuple[FrameTap, Any]] = []
+        self._lost_told = False
+
+    # --- log.frames ---------------------------------------------------------------------
+    def frame_buses(self) -> list[FrameBus]:
+        """The buses whose frames the log records (none without log.frames), in the loop's
+        order: each named after its channel (``can0``), the python-can arguments as JSON."""
+        if not getattr(self.cfg.log, "frames", False):
+            return []
+        return [FrameBus(name, json.dumps(self._args[k], sort_keys=True, default=repr))
+                for name, k in zip(bus_names([self._args[k] for k in self.keys]), self.keys)]
+
+    def record_frames(self, writer: Any) -> None:
+        """Tap every bus (the emergency stop's sends too) so that :meth:`log_frames` hands each
+        tick's frames to ``writer.frame_port(i)``; nothing without log.frames."""
+        if not self.frame_buses() or self.taps:
+            return
+        for i, io in enumerate(self.ios):
+            tap = FrameTap(io.bus)
+            io.bus = tap
+            self.taps.append(tap)
+            self._frame_log.append((tap, writer.frame_port(i)))
+        for key, bus in self.bus_of.items():
+            self.bus_of[key] = self.ios[self.keys.index(key)].bus
+        for ax in self._axes:
+            ax.motor_bus = self.bus_of[ax.bus_keys[0]]
+
+    def log_frames(self, tick: int, t_ns: int) -> None:
+        """The frames every bus received and sent since the last call, one batch per bus, as
+        tick ``tick`` (deadline ``t_ns``): after the tick's records, off the step's time."""
+        for tap, port in self._frame_log:
+            rx, tx = tap.rx, tap.tx
+            if rx or tx:
+                port.write(tick, t_ns, rx, tx)
+                rx.clear()
+                tx.clear()
+            if tap.lost and not self._lost_told:
+                self._lost_told = True
+                self.log.warning("can_frames_not_logged", frames=tap.lost, max_pending=MAX_PENDING,
+                                 note="more frames between two ticks than the log keeps (a flood?)")
 
     def _frame_io(self, bus: can.BusABC, can_args: dict, routes: dict) -> FrameIO:
         if can_args.get("interface") == "socketcan" and "can_filters" not in can_args:
@@ -102,3 +148,20 @@ class Buses:
                 total.update(v)
             return dict(total)
         return sum(values)
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+def bus_names(args: list[dict]) -> list[str]:
+    """Names of buses for topics and candump: the channel (``can0``, ``dev_ttyACM0``), else
+    ``bus<i>``; a name two buses share gets its bus's index (``can0-1``)."""
+    names = [_UNSAFE.sub("_", str(a.get("channel") or "")).strip("_.") or f"bus{i}" for i, a in enumerate(args)]
+    out: list[str] = []
+    for i, n in enumerate(names):
+        if names.count(n) > 1 or n in out:
+            n = f"{n}-{i}"
+            while n in out or n in names:
+                n += "_"
+        out.append(n)
+    return out

@@ -11,12 +11,14 @@ frames and unknown ids are counted and skipped, never raised.
 from __future__ import annotations
 
 import collections
-from typing import Callable
+import time
+from typing import Any, Callable
 
 import can
 
 from bowdend.drivers.base import route_key_of
 from bowdend.drivers.errors import MalformedFrame
+from bowdend.log.frames import MAX_PENDING
 
 MAX_DRAIN = 256          # frames handled per tick at most, so a flood cannot stall the loop
 
@@ -48,6 +50,40 @@ def classify_error_frame(msg: can.Message) -> str:
 
 def _ignore(msg: can.Message) -> None:
     return None
+
+
+class FrameTap:
+    """A bus that keeps every frame received and sent through it (log.frames): ``rx`` the
+    received ``can.Message``s, ``tx`` ``(monotonic ns right after the send, frame)`` of the
+    sends that succeeded, each up to MAX_PENDING until the log takes them (``lost`` counts the
+    rest). Without log.frames no tap exists: the loop's bus calls cost nothing more."""
+
+    __slots__ = ("bus", "rx", "tx", "lost")
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.rx: list[can.Message] = []
+        self.tx: list[tuple[int, can.Message]] = []
+        self.lost = 0
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            if len(self.rx) < MAX_PENDING:
+                self.rx.append(msg)
+            else:
+                self.lost += 1
+        return msg
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)         # a send that raised put nothing on the bus
+        if len(self.tx) < MAX_PENDING:
+            self.tx.append((time.monotonic_ns(), msg))
+        else:
+            self.lost += 1
+
+    def __getattr__(self, name: str) -> Any:     # shutdown, set_filters, state, ...: the bus's own
+        return getattr(self.bus, name)
 
 
 class FrameIO:
