@@ -211,6 +211,7 @@ def cmd(path: Path, target: str) -> int:
     if ex.bad_frames:
         print(f"warning: {ex.bad_frames} frame messages could not be decoded and are left out", file=note)
     if ex.damaged_chunks:
-        print(f"warning: {ex.damaged_chunks} damaged chunks: their frames are missing", file=note)
+        print(f"warning: {ex.damaged_chunks} damaged chunk{'s' * (ex.damaged_chunks != 1)}: their frames are "
+              "missing", file=note)
         return EXIT_DAMAGED
     return 0

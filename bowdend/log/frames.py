@@ -11,10 +11,11 @@ metadata record maps each bus name to the python-can arguments it was opened wit
 Batch (the pipe payload, kind :data:`FRAMES`): ``u32 count | u64 tick | i64 t_ns`` (the tick's
 deadline at byte 12, where every other payload of the pipe has its t_ns: the writer groups
 it with its tick, :data:`bowdend.log.schema.T_NS_OFFSET`), then ``count`` frames of
-``i64 time_ns | u32 id | u8 flags | u8 dlc | u8[8] data`` (22 bytes, little-endian). A frame's
-time is the receive timestamp (wall clock, as the interface gives it) for rx, and
-``time.monotonic_ns()`` right after ``bus.send`` returned for tx (flag :data:`MONO`: the
-writer shifts it onto the wall clock by the log's ``wall_minus_monotonic_ns``).
+``time | u32 id | u8 flags | u8 dlc | u8[8] data`` (22 bytes, little-endian). A frame's time
+is, for rx, the receive timestamp as the interface gives it (python-can's float s on the wall
+clock, packed as it is: f64), for tx ``time.monotonic_ns()`` right after ``bus.send`` returned
+(i64, flag :data:`MONO`: the writer shifts it onto the wall clock by the log's
+``wall_minus_monotonic_ns``); a received frame without a timestamp gets its tick's, as MONO.
 
 Frame message (CDR, XCDR1 little-endian)::
 
@@ -27,8 +28,9 @@ CAN FD is not recorded beyond its first 8 bytes: bowdend's protocols are classic
 
 from __future__ import annotations
 
+import math
 import struct
-from typing import Any, Iterator, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 from bowdend.log import schema
 
@@ -68,9 +70,11 @@ MAX_BUSES = 32
 EXTENDED, RTR, ERROR, TX, MONO = 1, 2, 4, 8, 16
 
 HEAD = struct.Struct("<IQq")             # count, tick, t_ns
-FRAME = struct.Struct("<qIBB8s")         # time_ns, id, flags, dlc, data
+FRAME = struct.Struct("<qIBB8s")         # time_ns (MONO set: tx, or rx without a timestamp), id, flags, dlc, data
+RX_FRAME = struct.Struct("<dIBB8s")      # a received frame's timestamp as the interface gave it (float s)
+assert RX_FRAME.size == FRAME.size
 assert HEAD.size == schema.T_NS_OFFSET + 8       # t_ns where the writer reads every payload's
-_pack_frame = FRAME.pack
+_pack_frame, _pack_rx = FRAME.pack, RX_FRAME.pack
 _pack_head = HEAD.pack
 
 #: Most frames a bus keeps between two batches (a flood or a long safe stop: the rest are counted).
@@ -123,7 +127,7 @@ def pack(tick: int, t_ns: int, rx: Sequence[Any], tx: Sequence[tuple[int, Any]])
         ts = m.timestamp
         fl = (m.is_extended_id and EXTENDED) | (m.is_remote_frame and RTR) | (m.is_error_frame and ERROR)
         if ts > 0:
-            add(_pack_frame(int(ts * 1e9), m.arbitration_id, fl, m.dlc, m.data))
+            add(_pack_rx(ts, m.arbitration_id, fl, m.dlc, m.data))
         else:                   # an interface without timestamps: the tick's
             add(_pack_frame(t_ns, m.arbitration_id, fl | MONO, m.dlc, m.data))
     for t, m in tx:
@@ -132,15 +136,31 @@ def pack(tick: int, t_ns: int, rx: Sequence[Any], tx: Sequence[tuple[int, Any]])
     return b"".join(parts)
 
 
-def unpack(payload: bytes | memoryview) -> tuple[int, int, Iterator[tuple[int, int, int, int, bytes]]]:
-    """(tick, t_ns, frames) of a batch, each frame ``(time_ns, id, flags, dlc, data8)``.
-    ValueError for a payload that is not a whole batch."""
+def wall_ns(seconds: float) -> int:
+    """A float timestamp in s as ns, to the ns the float holds (``int(s * 1e9)`` would round to 256 ns)."""
+    whole = int(seconds // 1)
+    return whole * 1_000_000_000 + round((seconds - whole) * 1e9)
+
+
+def unpack(payload: bytes | memoryview) -> tuple[int, int, list[tuple[int, int, int, int, bytes]]]:
+    """(tick, t_ns, frames) of a batch, each frame ``(time_ns, id, flags, dlc, data8)`` (a
+    received frame's float seconds made ns). ValueError for a payload that is not a whole batch."""
     if len(payload) < HEAD.size:
         raise ValueError("a frames batch shorter than its head")
     n, tick, t_ns = HEAD.unpack_from(payload, 0)
     if len(payload) != HEAD.size + n * FRAME.size:
         raise ValueError(f"a frames batch of {len(payload)} bytes does not hold its {n} frames")
-    return tick, t_ns, FRAME.iter_unpack(memoryview(payload)[HEAD.size:])
+    out = []
+    for off in range(HEAD.size, len(payload), FRAME.size):
+        fl = payload[off + 12]
+        if fl & MONO:
+            out.append(FRAME.unpack_from(payload, off))
+        else:
+            ts, cid, fl, dlc, data = RX_FRAME.unpack_from(payload, off)
+            if not math.isfinite(ts) or not 0 < ts < 9e9:
+                raise ValueError(f"a received frame with timestamp {ts!r}")
+            out.append((wall_ns(ts), cid, fl, dlc, data))
+    return tick, t_ns, out
 
 
 def frame_id_prefix(name: str) -> bytes:
@@ -168,7 +188,7 @@ def expand(payload: bytes, offset_ns: int, tx: int, rx: int, prefix: bytes) -> l
     """A batch as MCAP messages ``(channel, log_time, CDR payload)``: sent frames on channel
     ``tx``, received on ``rx``, a monotonic time moved onto the wall clock by ``offset_ns``."""
     _, _, items = unpack(payload)
-    out = []
+    out: list[tuple[int, int, bytes]] = []
     for t, cid, fl, dlc, data in items:
         if fl & MONO:
             t += offset_ns

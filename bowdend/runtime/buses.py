@@ -156,7 +156,8 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 def bus_names(args: list[dict]) -> list[str]:
     """Names of buses for topics and candump: the channel (``can0``, ``dev_ttyACM0``), else
     ``bus<i>``; a name two buses share gets its bus's index (``can0-1``)."""
-    names = [_UNSAFE.sub("_", str(a.get("channel") or "")).strip("_.") or f"bus{i}" for i, a in enumerate(args)]
+    channels = ["" if a.get("channel") is None else str(a["channel"]) for a in args]
+    names = [_UNSAFE.sub("_", c).strip("_.") or f"bus{i}" for i, c in enumerate(channels)]
     out: list[str] = []
     for i, n in enumerate(names):
         if names.count(n) > 1 or n in out:
