@@ -1,6 +1,6 @@
 """The loop's buses: one FrameIO per CAN bus the axes name (bowdend.runtime.bustopo), the
 routes of every axis on it, each axis's outgoing frames, and the SYNC each bus gets per tick.
-With log.frames every bus is tapped (canio.FrameTap) and each tick's frames go to the log."""
+With log.frames every FrameIO keeps what it received and sent, and each tick's frames go to the log."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from bowdend.drivers import cia301
 from bowdend.drivers.base import EXTENDED
 from bowdend.runtime.bustopo import bus_key, joint_args, motor_args
 from bowdend.log.frames import MAX_PENDING, FrameBus
-from bowdend.runtime.canio import FrameIO, FrameTap
+from bowdend.runtime.canio import FrameIO, SendTap
 
 
 class Buses:
@@ -69,8 +69,8 @@ class Buses:
         self.motor_io = self.ios[index[axes[0].bus_keys[0]]]
         self.shared = len(self.ios) == 1
         self.keys, self._args, self._axes = keys, args, axes
-        self.taps: list[FrameTap] = []
-        self._frame_log: list[tuple[FrameTap, Any]] = []
+        self.recording = False          # log.frames: record_frames() was called
+        self._frame_log: list[tuple[FrameIO, Any]] = []
         self._lost_told = False
 
     # --- log.frames ---------------------------------------------------------------------
@@ -83,32 +83,32 @@ class Buses:
                 for name, k in zip(bus_names([self._args[k] for k in self.keys]), self.keys)]
 
     def record_frames(self, writer: Any) -> None:
-        """Tap every bus (the emergency stop's sends too) so that :meth:`log_frames` hands each
-        tick's frames to ``writer.frame_port(i)``; nothing without log.frames."""
-        if not self.frame_buses() or self.taps:
+        """Record every bus's frames (the emergency stop's sends too) so that :meth:`log_frames`
+        hands each tick's to ``writer.frame_port(i)``; nothing without log.frames."""
+        if not self.frame_buses() or self.recording:
             return
         for i, io in enumerate(self.ios):
-            tap = FrameTap(io.bus)
-            io.bus = tap
-            self.taps.append(tap)
-            self._frame_log.append((tap, writer.frame_port(i)))
-        for key, bus in self.bus_of.items():
-            self.bus_of[key] = self.ios[self.keys.index(key)].bus
+            io.record()
+            self._frame_log.append((io, writer.frame_port(i)))
+        for key in self.bus_of:
+            io = self.ios[self.keys.index(key)]
+            self.bus_of[key] = SendTap(io.bus, io)
         for ax in self._axes:
             ax.motor_bus = self.bus_of[ax.bus_keys[0]]
+        self.recording = True
 
     def log_frames(self, tick: int, t_ns: int) -> None:
         """The frames every bus received and sent since the last call, one batch per bus, as
         tick ``tick`` (deadline ``t_ns``): after the tick's records, off the step's time."""
-        for tap, port in self._frame_log:
-            rx, tx = tap.rx, tap.tx
+        for io, port in self._frame_log:
+            rx, tx = io.rx_log, io.tx_log
             if rx or tx:
                 port.write(tick, t_ns, rx, tx)
-                rx.clear()
-                tx.clear()
-            if tap.lost and not self._lost_told:
+                rx.clear()              # type: ignore[union-attr]
+                tx.clear()              # type: ignore[union-attr]
+            if io.frames_lost and not self._lost_told:
                 self._lost_told = True
-                self.log.warning("can_frames_not_logged", frames=tap.lost, max_pending=MAX_PENDING,
+                self.log.warning("can_frames_not_logged", frames=io.frames_lost, max_pending=MAX_PENDING,
                                  note="more frames between two ticks than the log keeps (a flood?)")
 
     def _frame_io(self, bus: can.BusABC, can_args: dict, routes: dict) -> FrameIO:

@@ -52,37 +52,22 @@ def _ignore(msg: can.Message) -> None:
     return None
 
 
-class FrameTap:
-    """A bus that keeps every frame received and sent through it (log.frames): ``rx`` the
-    received ``can.Message``s, ``tx`` ``(monotonic ns right after the send, frame)`` of the
-    sends that succeeded, each up to MAX_PENDING until the log takes them (``lost`` counts the
-    rest). Without log.frames no tap exists: the loop's bus calls cost nothing more."""
+class SendTap:
+    """The bus as the emergency stop sends on it (``ax.motor_bus``) with log.frames: each send
+    that went out joins its FrameIO's ``tx_log``. Everything else is the bus's own."""
 
-    __slots__ = ("bus", "rx", "tx", "lost")
+    __slots__ = ("bus", "io")
 
-    def __init__(self, bus: can.BusABC) -> None:
-        self.bus = bus
-        self.rx: list[can.Message] = []
-        self.tx: list[tuple[int, can.Message]] = []
-        self.lost = 0
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        msg = self.bus.recv(timeout)
-        if msg is not None:
-            if len(self.rx) < MAX_PENDING:
-                self.rx.append(msg)
-            else:
-                self.lost += 1
-        return msg
+    def __init__(self, bus: can.BusABC, io: FrameIO) -> None:
+        self.bus, self.io = bus, io
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.bus.send(msg, timeout)         # a send that raised put nothing on the bus
-        if len(self.tx) < MAX_PENDING:
-            self.tx.append((time.monotonic_ns(), msg))
-        else:
-            self.lost += 1
+        log = self.io.tx_log
+        if log is not None:
+            log.append((time.monotonic_ns(), msg))
 
-    def __getattr__(self, name: str) -> Any:     # shutdown, set_filters, state, ...: the bus's own
+    def __getattr__(self, name: str) -> Any:
         return getattr(self.bus, name)
 
 
@@ -108,17 +93,34 @@ class FrameIO:
         self._window_errors = 0
         self._window_tick = 0
         self._warned: set[str] = set()
+        # log.frames (record()): what was received and sent since the log took them last
+        self.rx_log: list[can.Message] | None = None
+        self.tx_log: list[tuple[int, can.Message]] | None = None
+        self.frames_lost = 0
+
+    def record(self) -> None:
+        """Keep every frame received (``rx_log``) and every send that went out (``tx_log``:
+        (monotonic ns right after the send, frame)) until the log takes them; beyond MAX_PENDING
+        each they are counted in ``frames_lost``. Without it the loop pays one test per call."""
+        if self.rx_log is None:
+            self.rx_log, self.tx_log = [], []
 
     def _raise_fault(self, reason: str) -> None:
         if self.fault is None:
             self.fault = reason
 
     def send(self, frames: list[can.Message]) -> None:
+        log = self.tx_log
+        if log is not None and len(log) > MAX_PENDING:
+            self.frames_lost += len(log) - MAX_PENDING
+            del log[MAX_PENDING:]
         for f in frames:
             # Interfaces that echo our own frames (udp_multicast) must not count them as unknown.
             self.routes.setdefault(route_key_of(f), _ignore)
             try:
                 self.bus.send(f, timeout=0)
+                if log is not None:
+                    log.append((time.monotonic_ns(), f))
                 self._send_run = 0
             except (can.CanError, OSError) as exc:
                 self.send_errors += 1
@@ -132,7 +134,10 @@ class FrameIO:
         """Handle what is there, up to MAX_DRAIN frames; returns how many were taken."""
         if tick - self._window_tick >= self.ticks_per_s:
             self._window_tick, self._window_errors = tick, 0
-        recv, routes = self.bus.recv, self.routes
+        recv, routes, log = self.bus.recv, self.routes, self.rx_log
+        if log is not None and len(log) > MAX_PENDING:     # a flood, or a long safe stop
+            self.frames_lost += len(log) - MAX_PENDING
+            del log[MAX_PENDING:]
         for n in range(MAX_DRAIN):
             try:
                 msg = recv(timeout=0)
@@ -148,6 +153,8 @@ class FrameIO:
             if msg is None:
                 return n
             self.received += 1
+            if log is not None:
+                log.append(msg)
             if msg.is_error_frame:
                 self._on_error_frame(msg)
                 continue

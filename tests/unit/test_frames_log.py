@@ -1,7 +1,7 @@
 """log.frames (#20) through the writers: the thread and the process writer expand each bus's
 batches into can_msgs/msg/Frame messages that the ROS 2 decoder of mcap-ros2-support reads,
 at the frames' own times; a log without frames has exactly the channels it had before; the
-loop's tap records what went over the bus and nothing else."""
+loop records what went over the bus and nothing else."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import json
 
 import can
 import pytest
+import structlog
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -18,7 +19,7 @@ from bowdend.log.proc import ProcessLogWriter
 from bowdend.log.reader import read_ticks
 from bowdend.log.writer import TickLogWriter
 from bowdend.runtime.buses import bus_names
-from bowdend.runtime.canio import FrameTap
+from bowdend.runtime.canio import FrameIO, SendTap
 
 BUSES = [frames.FrameBus("can0", json.dumps({"interface": "socketcan", "channel": "can0"})),
          frames.FrameBus("vcan1", json.dumps({"interface": "virtual", "channel": "vcan1"}))]
@@ -138,34 +139,54 @@ class _Bus:
         return "filters"
 
 
-def test_the_tap_keeps_what_was_received_and_what_was_sent():
+def _io(bus) -> FrameIO:
+    return FrameIO(bus, {0x10: lambda m: None}, structlog.get_logger(), 1000, 100, 3)
+
+
+def test_a_recording_frameio_keeps_what_was_received_and_what_was_sent():
     bus = _Bus()
-    tap = FrameTap(bus)
-    assert [tap.recv(0).arbitration_id, tap.recv(0).arbitration_id, tap.recv(0)] == [0x10, 0x11, None]
+    io = _io(bus)
+    assert io.rx_log is None and io.tx_log is None          # off: nothing is kept
+    io.record()
+    assert io.drain(0) == 2                                 # the unknown 0x11 too: it was on the bus
     a = msg(0x20, b"")
-    tap.send(a, 0)
-    assert [m.arbitration_id for m in tap.rx] == [0x10, 0x11] and bus.sent == [a]
-    assert tap.tx[0][1] is a and tap.tx[0][0] > 0
-    assert tap.set_filters() == "filters"        # the rest is the bus's own
+    io.send([a])
+    assert [m.arbitration_id for m in io.rx_log] == [0x10, 0x11] and bus.sent == [a]
+    assert io.tx_log[0][1] is a and io.tx_log[0][0] > 0
 
 
 def test_a_send_that_failed_is_not_recorded():
-    tap = FrameTap(_Bus(fail=True))
+    io = _io(_Bus(fail=True))
+    io.record()
+    io.send([msg(0x20, b"")])
+    assert io.tx_log == [] and io.send_errors == 1
+
+
+def test_the_emergency_stops_sends_on_the_motor_bus_are_recorded_too():
+    bus = _Bus()
+    io = _io(bus)
+    io.record()
+    tap = SendTap(bus, io)
+    tap.send(msg(0x21, b"\x07"), 0)
+    assert bus.sent[0].arbitration_id == 0x21 and io.tx_log[0][1].arbitration_id == 0x21
+    assert tap.set_filters() == "filters"                    # the rest is the bus's own
     with pytest.raises(can.CanOperationError):
-        tap.send(msg(0x20, b""), 0)
-    assert tap.tx == []
+        SendTap(_Bus(fail=True), io).send(msg(0x22, b""), 0)
+    assert len(io.tx_log) == 1
 
 
-def test_the_tap_keeps_at_most_max_pending_and_counts_the_rest(monkeypatch):
+def test_at_most_max_pending_are_kept_the_rest_counted(monkeypatch):
     monkeypatch.setattr("bowdend.runtime.canio.MAX_PENDING", 3)
     bus = _Bus()
-    bus.queue = [msg(i, b"") for i in range(5)]
-    tap = FrameTap(bus)
-    while tap.recv(0) is not None:
-        pass
-    for i in range(4):
-        tap.send(msg(i, b""), 0)
-    assert len(tap.rx) == 3 and len(tap.tx) == 3 and tap.lost == 3
+    bus.queue = [msg(0x10, b"") for _ in range(5)]
+    io = _io(bus)
+    io.record()
+    io.drain(0)
+    for i in range(5):
+        io.send([msg(i, b"")])
+    io.drain(1)                                            # the cap applies at the next call
+    io.send([])
+    assert len(io.rx_log) == 3 and len(io.tx_log) == 3 and io.frames_lost == 2 + 2
 
 
 def test_bus_names_are_their_channels_made_topic_safe_and_unique():
