@@ -201,3 +201,25 @@ def test_bus_names_are_their_channels_made_topic_safe_and_unique():
 def test_log_frames_is_a_key_off_by_default():
     assert config.load(None).log.frames is False
     assert config.override(config.load(None), ["log.frames=true"]).log.frames is True
+
+
+def test_the_writer_process_reads_a_frames_batch_behind_its_tag_and_length(tmp_path, monkeypatch):
+    """The pipe, byte by byte: tag 0x0D = kind 5 (frames) | bus 1 << 3, a u32 length, the batch;
+    a length no daemon writes ends the read (garbage), the file is still finished."""
+    import io as _io_mod
+
+    from bowdend.log import proc
+    monkeypatch.setattr(proc.signal, "signal", lambda *a: None)     # the child ignores SIGINT: not pytest
+    path = tmp_path / "pipe.mcap"
+    args = {"path": str(path), "metadata": {}, "frames": [list(b) for b in BUSES]}
+    batch = frames.pack(0, 0, [], [(5_000, msg(0x7, b"\x01"))])
+    stream = (json.dumps(args).encode() + b"\n"
+              + b"\x00" + schema.encode(tick(0))
+              + b"\x0d" + len(batch).to_bytes(4, "little") + batch
+              + b"\x0d" + (1 << 30).to_bytes(4, "little") + b"never read")
+    out = _io_mod.StringIO()
+    assert proc._child(_io_mod.BytesIO(stream), out) == 0
+    stats = json.loads(out.getvalue().splitlines()[-1])["stats"]
+    assert stats["written"] == 1 and stats["rejected"] == 0
+    got, _ = read_frames(path)
+    assert [(t, d.header.frame_id, d.id, d.dlc) for t, _, _, _, d in got] == [("/bowdend/can/vcan1/tx", "vcan1", 7, 1)]
