@@ -56,6 +56,7 @@ class Export:
     truncated: bool = False
     out_of_order: int = 0
     bad_frames: int = 0
+    channels: int = 0               # frame channels the log has (log.frames), with or without frames
 
     @property
     def frames(self) -> int:
@@ -106,6 +107,8 @@ def _messages(buf: Any, size: int, ex: Export) -> Iterator[tuple[str, str, int, 
                 try:
                     cid, sid = struct.unpack_from("<HH", mv, body)
                     topic, _ = _string(mv, body + 4, nxt)
+                    if cid not in channels and topic.startswith(can_frames.TOPIC_PREFIX):
+                        ex.channels += 1
                     channels[cid] = (topic, sid)
                 except (_Damaged, struct.error):
                     pass
@@ -171,6 +174,8 @@ def export(path: Path, target: str) -> Export:
     frames = frames_of(path, ex)
     first = next(frames, None)
     if first is None:
+        if ex.channels:
+            raise UsageError(f"{path}: the log records raw CAN frames (log.frames) but holds none")
         raise UsageError(f"{path}: no raw CAN frames in this log (record them with log.frames: true)")
     try:
         out: IO[str] = sys.stdout if target == "-" else open(target, "w", encoding="ascii", newline="\n")

@@ -51,7 +51,7 @@ class Buses:
         self.outs: list[list[can.Message]] = []      # per bus: the motors' frames, then
         self.jouts: list[list[can.Message]] = []     # the encoders' (today's order on a shared bus)
         self.syncs: list[list[can.Message]] = []
-        self.bus_of: dict[str, can.BusABC] = {}
+        self.bus_of: dict[str, Any] = {}          # a bus, or its SendTap with log.frames
         index: dict[str, int] = {}
         for key in keys:
             bus = opened.get(key, fallback)

@@ -200,3 +200,13 @@ def test_a_damaged_chunk_costs_its_frames_and_exits_4(logs, tmp_path, capsys):
     assert code == 4 and "1 damaged chunk: their frames are missing" in out
     n = len(list(can.LogReader(str(tmp_path / "bad.log"))))
     assert 0 < n < _frame_messages(d / "one.mcap")
+
+
+def test_a_log_that_records_frames_but_holds_none(tmp_path, capsys):
+    from bowdend.log.frames import FrameBus
+    from bowdend.log.writer import TickLogWriter
+    w = TickLogWriter(tmp_path / "e.mcap", metadata={}, frames=[FrameBus("can0", "{}")])
+    w.start()
+    w.close()
+    code, _, err = _main(capsys, "replay", tmp_path / "e.mcap", "--candump", tmp_path / "e.log")
+    assert code == 2 and "records raw CAN frames (log.frames) but holds none" in err
