@@ -28,6 +28,7 @@ from typing import IO, Any, Iterator
 
 from bowdend.errors import EXIT_DAMAGED, UsageError
 from bowdend.log import frames as can_frames
+from bowdend.log import schema
 from bowdend.log.mcaprecords import (
     _REC_HEAD,
     _U16,
@@ -46,6 +47,7 @@ CAN_ERR_FLAG = 0x20000000
 #: frames of a tick follow its records, and a received frame's timestamp may precede its drain.
 REORDER_WINDOW_NS = 10_000_000_000
 _MSG_HEAD = struct.Struct("<HIQQ")       # channel, sequence, log_time, publish_time
+_BODY = struct.Struct("<IBBBB8s")        # a Frame after its frame_id: id, is_rtr, is_extended, is_error, dlc, data
 
 
 @dataclass
@@ -65,26 +67,51 @@ class Export:
 
 def line(t_ns: int, bus: str, f: can_frames.Frame) -> str:
     """One candump -L line for frame ``f`` of bus ``bus`` at wall time ``t_ns``."""
+    return _line(t_ns, bus, f.id, f.is_rtr, f.is_extended, f.is_error, f.dlc, f.data)
+
+
+def _line(t_ns: int, bus: str, cid: int, rtr: Any, ext: Any, err: Any, dlc: int, data: bytes) -> str:
     sec, usec = divmod(t_ns // 1000, 1_000_000)
-    if f.is_error:
-        cid = f"{(f.id & 0x1FFFFFFF) | CAN_ERR_FLAG:08X}"
-    elif f.is_extended:
-        cid = f"{f.id & 0x1FFFFFFF:08X}"
+    if err:
+        ident = f"{(cid & 0x1FFFFFFF) | CAN_ERR_FLAG:08X}"
+    elif ext:
+        ident = f"{cid & 0x1FFFFFFF:08X}"
     else:
-        cid = f"{f.id & 0x7FF:03X}"
-    if f.is_rtr:
-        body = "R" + (str(f.dlc) if 0 < f.dlc <= 8 else "")
+        ident = f"{cid & 0x7FF:03X}"
+    if rtr:
+        body = "R" + (str(dlc) if 0 < dlc <= 8 else "")
     else:
-        body = f.payload.hex().upper()
-    return f"({sec}.{usec:06d}) {bus} {cid}#{body}\n"
+        body = data[:min(dlc, 8)].hex().upper()
+    return f"({sec}.{usec:06d}) {bus} {ident}#{body}\n"
 
 
-def _messages(buf: Any, size: int, ex: Export) -> Iterator[tuple[str, str, int, int, bytes]]:
-    """``(topic, schema name, channel id, log_time, payload)`` of every message, in file order."""
+class _Channel:
+    """A frame channel: its bus, direction, and the fixed layout of bowdend's own messages on
+    it (frame_id = the bus name), so most payloads are read at a fixed offset."""
+
+    __slots__ = ("bus", "rx", "size", "prefix", "off")
+
+    def __init__(self, topic: str) -> None:
+        self.bus, _, direction = topic[len(can_frames.TOPIC_PREFIX):].rpartition("/")
+        self.rx = direction != "tx"
+        self.prefix = can_frames.frame_id_prefix(self.bus)
+        self.off = 12 + len(self.prefix)
+        self.size = self.off + _BODY.size
+
+    def decode(self, payload: bytes) -> tuple:
+        """(id, is_rtr, is_extended, is_error, dlc, data); ValueError if it is not a frame."""
+        if len(payload) == self.size and payload[:4] == schema.CDR_HEADER and payload[12:self.off] == self.prefix:
+            return _BODY.unpack_from(payload, self.off)
+        f = can_frames.decode(payload)                  # another writer: another frame_id
+        return f.id, f.is_rtr, f.is_extended, f.is_error, f.dlc, f.data
+
+
+def _messages(buf: Any, size: int, ex: Export) -> Iterator[tuple[_Channel, int, bytes]]:
+    """``(channel, log_time, payload)`` of every message of a frame channel, in file order."""
     schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, int]] = {}
+    channels: dict[int, _Channel | None] = {}
 
-    def walk(mv: Any, p: int, end: int, top: bool) -> Iterator[tuple[str, int, int, int, bytes]]:
+    def walk(mv: Any, p: int, end: int, top: bool) -> Iterator[tuple[_Channel, int, bytes]]:
         while p + 9 <= end:
             op, ln = _REC_HEAD.unpack_from(mv, p)
             body, nxt = p + 9, p + 9 + ln
@@ -94,9 +121,9 @@ def _messages(buf: Any, size: int, ex: Export) -> Iterator[tuple[str, str, int, 
                 return
             if op == OP_MESSAGE and nxt - body >= _MSG_HEAD.size:
                 cid, _seq, t, _pub = _MSG_HEAD.unpack_from(mv, body)
-                if cid in channels:
-                    topic, sid = channels[cid]
-                    yield topic, sid, cid, t, mv[body + _MSG_HEAD.size:nxt]
+                ch = channels.get(cid)
+                if ch is not None:
+                    yield ch, t, mv[body + _MSG_HEAD.size:nxt]
             elif op == OP_SCHEMA:
                 try:
                     (sid,) = _U16.unpack_from(mv, body)
@@ -107,11 +134,13 @@ def _messages(buf: Any, size: int, ex: Export) -> Iterator[tuple[str, str, int, 
                 try:
                     cid, sid = struct.unpack_from("<HH", mv, body)
                     topic, _ = _string(mv, body + 4, nxt)
-                    if cid not in channels and topic.startswith(can_frames.TOPIC_PREFIX):
-                        ex.channels += 1
-                    channels[cid] = (topic, sid)
                 except (_Damaged, struct.error):
                     pass
+                else:
+                    if cid not in channels:
+                        frame = topic.startswith(can_frames.TOPIC_PREFIX) and schemas.get(sid) == can_frames.SCHEMA_NAME
+                        channels[cid] = _Channel(topic) if frame else None
+                        ex.channels += frame
             elif op == OP_CHUNK and top:
                 try:
                     data = _chunk_records(mv, body, nxt, True)
@@ -121,13 +150,13 @@ def _messages(buf: Any, size: int, ex: Export) -> Iterator[tuple[str, str, int, 
                     yield from walk(data, 0, len(data), False)
             p = nxt
 
-    for topic, sid, cid, t, payload in walk(buf, len(MAGIC), size, True):
-        yield topic, schemas.get(sid, ""), cid, t, payload
+    yield from walk(buf, len(MAGIC), size, True)
 
 
-def frames_of(path: Path, ex: Export) -> Iterator[tuple[int, str, can_frames.Frame]]:
-    """``(log_time ns, bus, frame)`` of every raw frame of the log at ``path``, in time order
-    (ties: in the order they were logged). UsageError for what is not a bowdend log."""
+def frames_of(path: Path, ex: Export) -> Iterator[tuple]:
+    """``(log_time ns, n, bus, id, is_rtr, is_extended, is_error, dlc, data)`` of every raw frame
+    of the log at ``path`` (``n``: its place in the file), in time order (ties: in the order
+    they were logged). UsageError for what is not a bowdend log."""
     try:
         f = open(path, "rb")
     except OSError as exc:
@@ -137,33 +166,39 @@ def frames_of(path: Path, ex: Export) -> Iterator[tuple[int, str, can_frames.Fra
         if size < len(MAGIC) or f.read(len(MAGIC)) != MAGIC:
             raise UsageError(f"{path}: not an MCAP log")
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
-            heap: list[tuple[int, int, str, can_frames.Frame]] = []
+            heap: list[tuple] = []
+            push, pop = heapq.heappush, heapq.heappop
             n = newest = 0
             last = -1
-            prefix = can_frames.TOPIC_PREFIX
-            for topic, sname, _cid, t, payload in _messages(buf, size, ex):
-                if sname != can_frames.SCHEMA_NAME or not topic.startswith(prefix):
-                    continue
-                bus, _, direction = topic[len(prefix):].rpartition("/")
+            counts = ex.counts
+            for ch, t, payload in _messages(buf, size, ex):
                 try:
-                    frame = can_frames.decode(payload)
-                except ValueError:
+                    fields = ch.decode(payload)
+                except (ValueError, struct.error):
                     ex.bad_frames += 1
                     continue
-                ex.counts.setdefault(bus, [0, 0])[direction != "tx"] += 1
-                heapq.heappush(heap, (t, n, bus, frame))
+                c = counts.get(ch.bus)
+                if c is None:
+                    c = counts[ch.bus] = [0, 0]
+                c[ch.rx] += 1
+                push(heap, (t, n, ch.bus, *fields))
                 n += 1
-                newest = max(newest, t)
-                while heap and heap[0][0] < newest - REORDER_WINDOW_NS:
-                    t0, _, b, fr = heapq.heappop(heap)
-                    ex.out_of_order += t0 < last
-                    last = max(last, t0)
-                    yield t0, b, fr
+                if t > newest:
+                    newest = t
+                while heap[0][0] < newest - REORDER_WINDOW_NS:
+                    item = pop(heap)
+                    if item[0] < last:
+                        ex.out_of_order += 1
+                    else:
+                        last = item[0]
+                    yield item
             while heap:
-                t0, _, b, fr = heapq.heappop(heap)
-                ex.out_of_order += t0 < last
-                last = max(last, t0)
-                yield t0, b, fr
+                item = pop(heap)
+                if item[0] < last:
+                    ex.out_of_order += 1
+                else:
+                    last = item[0]
+                yield item
 
 
 def export(path: Path, target: str) -> Export:
@@ -183,9 +218,9 @@ def export(path: Path, target: str) -> Export:
         raise UsageError(f"--candump {target}: cannot write it: {exc.strerror or exc}") from None
     try:
         write = out.write
-        write(line(*first))
-        for t, bus, frame in frames:
-            write(line(t, bus, frame))
+        write(_line(first[0], *first[2:]))
+        for t, _n, *rest in frames:
+            write(_line(t, *rest))
     finally:
         if out is not sys.stdout:
             out.close()
