@@ -54,6 +54,10 @@ def logs(tmp_path_factory):
     assert runner.run(two, duration=1.5, log_path=d / "two.mcap").exit_code == 0
     off = config.override(config.load(None), [f"can.channel={ch}-off", *base[1:]])
     assert runner.run(off, duration=0.3, log_path=d / "off.mcap").exit_code == 0
+    rot = config.override(config.load(None), [f"can.channel={ch}-rot", *base[1:], "log.frames=true", "log.rotate_s=0.5",
+                                              "log.writer=thread"])
+    (d / "rot").mkdir()
+    assert runner.run(rot, duration=1.5, log_path=d / "rot" / "run.mcap").exit_code == 0
     return d, ch
 
 
@@ -210,3 +214,24 @@ def test_a_log_that_records_frames_but_holds_none(tmp_path, capsys):
     w.close()
     code, _, err = _main(capsys, "replay", tmp_path / "e.mcap", "--candump", tmp_path / "e.log")
     assert code == 2 and "records raw CAN frames (log.frames) but holds none" in err
+
+
+def test_a_rotated_run_of_the_thread_writer_keeps_each_ticks_frames_in_its_part(logs, capsys):
+    d, ch = logs
+    parts = sorted((d / "rot").glob("run*.mcap"))
+    assert len(parts) >= 3
+    period = 4_000_000                                              # 250 Hz
+    stopping = False
+    for p in parts:
+        assert _main(capsys, "replay", p, "--candump", p.with_suffix(".log"))[0] == 0
+        table, _ = load(p)
+        offset = _wall_offset(p)
+        sent = [round(m.timestamp * 1e6) * 1000 - offset for m in can.LogReader(str(p.with_suffix(".log")))
+                if m.arbitration_id == SET_INPUT_POS]
+        # a Set_Input_Pos each ENABLING and RUNNING tick and the first STOPPING one (the hold)
+        phase = table["phase"]
+        first_stop = int(not stopping and bool(np.any(phase == Phase.STOPPING)))
+        stopping = stopping or bool(first_stop)
+        assert sent and len(sent) == int(np.sum((phase == Phase.ENABLING) | (phase == Phase.RUNNING))) + first_stop
+        # a command frame is sent in its tick: within the part's first and last tick
+        assert table["t_ns"][0] - 1000 <= min(sent) and max(sent) <= table["t_ns"][-1] + period
