@@ -235,3 +235,31 @@ def test_a_rotated_run_of_the_thread_writer_keeps_each_ticks_frames_in_its_part(
         assert sent and len(sent) == int(np.sum((phase == Phase.ENABLING) | (phase == Phase.RUNNING))) + first_stop
         # a command frame is sent in its tick: within the part's first and last tick
         assert table["t_ns"][0] - 1000 <= min(sent) and max(sent) <= table["t_ns"][-1] + period
+
+
+def test_a_killed_daemon_leaves_its_frames_readable(tmp_path, capsys):
+    """SIGKILL: the writer process reads the pipe to its end and finishes the file, frames too."""
+    import signal
+    import sys
+    import time
+    log = tmp_path / "k.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "bowdend.cli", "run", "--log", str(log), "--set", "loop.priority=null",
+                             "--set", "loop.rate_hz=250", "--set", "safety.max_missed=0.9", "--set", "log.frames=true",
+                             "--set", f"can.channel=t20f-kill-{os.getpid()}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (log.exists() and log.stat().st_size > 20_000):
+            time.sleep(0.05)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    for _ in range(100):                          # the writer process finishes the file after EOF
+        with open(log, "rb") as f:
+            if f.seek(-8, 2) and f.read() == b"\x89MCAP0\r\n":
+                break
+        time.sleep(0.1)
+    code, out, _ = _main(capsys, "replay", log, "--candump", tmp_path / "k.log")
+    assert code == 0 and "cut record" not in out
+    msgs = list(can.LogReader(str(tmp_path / "k.log")))
+    assert len(msgs) == _frame_messages(log) > 100
