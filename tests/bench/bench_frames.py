@@ -18,6 +18,7 @@ from pathlib import Path
 import can
 import structlog
 
+from bowdend.log import schema
 from bowdend.log.frames import FrameBus
 from bowdend.log.proc import ProcessLogWriter
 from bowdend.runtime.canio import FrameIO
@@ -88,6 +89,13 @@ def main(argv: list[str] | None = None) -> int:
                 if w._n_pending >= w.batch:     # the next tick's first record hands the batch over
                     w._flush()
         rows.append((f"log_frames: pack {a.rx + a.tx} frames + ProcFrames.write (+ pipe)", _best(batch, a.n)))
+        rec = schema.TickRecord(0, 0, *([0.0] * 11), 0, 20_000, 0, 2)
+
+        def record(n: int) -> None:         # for scale: what every tick pays already
+            write = w.write
+            for k in range(n):
+                write(rec._replace(tick=k, t_ns=k * 1_000_000))
+        rows.append(("for scale: one TickRecord through ProcessLogWriter.write", _best(record, a.n)))
         w.close()
     width = max(len(r) for r, _ in rows)
     for r, ns in rows:
