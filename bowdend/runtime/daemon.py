@@ -388,6 +388,8 @@ class Daemon:
                     for sp in ax.setpoint_log:
                         out.write(sp)
                 ax.setpoint_log.clear()
+        if self.buses.recording:        # log.frames: this tick's frames, after its records
+            self.buses.log_frames(wake.tick, wake.deadline_ns)
         if writer is not None and writer.error is not None and not self._log_failed:
             self._on_log_error(writer.error)
         i = self.result.ticks % STEP_RING
@@ -434,9 +436,11 @@ class Daemon:
                                             setpoints=True,    # a change may make it a stream
                                             preview=ax.logs_preview) for ax in self.axes]
             self.writer = open_writer(self.cfg, self.log_path, main, self.retention_glob, axes=channels,
-                                      multi=self.cfg.multi, axis_metadata=per_axis)
+                                      multi=self.cfg.multi, axis_metadata=per_axis,
+                                      frames=self.buses.frame_buses())
             for i, ax in enumerate(self.axes):
                 ax.log = self.writer.axis(i)
+            self.buses.record_frames(self.writer)      # log.frames: every bus's frames (else nothing)
         lp = self.cfg.loop
         if self.realtime:
             rt = setup_realtime(lp.priority, lp.cpus, lp.lock_memory, lp.gc_freeze)
@@ -468,6 +472,8 @@ class Daemon:
         self.result.drive_idle = emergency_stop(self.axes, self.ios, self.cfg.safety.stop_timeout,
                                                 self.ticker.next_tick, self.period_ns, self.clock, self.sleep,
                                                 self.log)
+        if self.buses.recording:        # the safe stop's frames, before the writer closes
+            self.buses.log_frames(self.ticker.next_tick, self.clock())
 
     def _finish(self) -> None:
         snapshot.finish(self)
