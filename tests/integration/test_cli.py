@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -13,6 +12,8 @@ import time
 
 import numpy as np
 import pytest
+
+from tests.support.net import netns_problem
 
 from bowdend.log.reader import read_ticks
 from bowdend.log.schema import Phase
@@ -77,17 +78,7 @@ def test_check_config_ok_and_bad(tmp_path):
     assert p.returncode == 2 and "joint.node_id" in p.stderr and str(bad) in p.stderr
 
 
-def _netns_ok() -> str | None:
-    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "needs Linux with unshare and ip"
-    r = subprocess.run(["unshare", "-n", "true"], capture_output=True)
-    if r.returncode != 0:
-        return f"network namespaces not permitted here: {r.stderr.decode().strip()}"
-    try:
-        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
-    except ImportError:
-        return "msgpack not installed (pip install bowdend[udp])"
-    return None
+_netns_ok = netns_problem
 
 
 @pytest.mark.netns

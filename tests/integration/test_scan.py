@@ -24,11 +24,8 @@ from .conftest import REPO
 _ch = count()
 
 
-@pytest.fixture(autouse=True)
-def _scan_command(monkeypatch):
-    """`scan` among the CLI's commands (whether or not cli.COMMAND_MODULES lists it yet)."""
-    if "bowdend.service.scan" not in cli.COMMAND_MODULES:
-        monkeypatch.setattr(cli, "COMMAND_MODULES", (*cli.COMMAND_MODULES, "bowdend.service.scan"))
+def test_scan_is_a_command_of_the_cli():
+    assert "bowdend.service.scan" in cli.COMMAND_MODULES and "scan" in cli.OUTPUT_ONLY
 
 
 def channel() -> str:

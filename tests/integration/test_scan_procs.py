@@ -6,29 +6,16 @@ its boot-up, so only --active (its SDO answer) finds it."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import textwrap
 
 import pytest
 
-# `scan` registered whether or not bowdend.cli's COMMAND_MODULES lists it yet
-SCAN = ("import sys; from bowdend import cli; m = 'bowdend.service.scan'; "
-        "cli.COMMAND_MODULES += () if m in cli.COMMAND_MODULES else (m,); sys.exit(cli.main(sys.argv[1:]))")
+from tests.support.net import netns_problem
 
 
-def _netns_problem() -> str | None:
-    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "needs Linux with unshare and ip"
-    r = subprocess.run(["unshare", "-n", "true"], capture_output=True)
-    if r.returncode != 0:
-        return f"network namespaces not permitted here: {r.stderr.decode().strip()}"
-    try:
-        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
-    except ImportError:
-        return "msgpack not installed (pip install bowdend[udp])"
-    return None
+_netns_problem = netns_problem
 
 
 @pytest.mark.netns
@@ -52,9 +39,9 @@ def test_scan_a_sim_in_another_process(tmp_path):
         for i in $(seq 100); do grep -q sim_start {tmp_path}/sim.out && break; sleep 0.1; done
         sleep 0.5                   # its boot-up frame is gone by then
         set +e
-        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --json > {tmp_path}/passive.json; echo $? > {tmp_path}/rc
-        {py} -c "{SCAN}" scan --config {cfg} --duration 1 --active --json > {tmp_path}/active.json; echo $? >> {tmp_path}/rc
-        {py} -c "{SCAN}" scan --config {cfg} --duration 1 > {tmp_path}/text.out; echo $? >> {tmp_path}/rc
+        {py} -m bowdend scan --config {cfg} --duration 1 --json > {tmp_path}/passive.json; echo $? > {tmp_path}/rc
+        {py} -m bowdend scan --config {cfg} --duration 1 --active --json > {tmp_path}/active.json; echo $? >> {tmp_path}/rc
+        {py} -m bowdend scan --config {cfg} --duration 1 > {tmp_path}/text.out; echo $? >> {tmp_path}/rc
         kill -INT $sim
         wait $sim
     """)
@@ -83,7 +70,7 @@ def test_scan_a_sim_in_another_process(tmp_path):
 def test_ctrl_c_ends_the_scan_early_with_what_was_heard():
     import signal
     import time
-    p = subprocess.Popen([sys.executable, "-c", SCAN, "scan", "-i", "virtual", "-c", "scan-sigint", "--duration", "60"],
+    p = subprocess.Popen([sys.executable, "-m", "bowdend", "scan", "-i", "virtual", "-c", "scan-sigint", "--duration", "60"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     status = f"/proc/{p.pid}/status"
     deadline = time.monotonic() + 30
