@@ -19,6 +19,7 @@ costs only its own frames, and the command then exits 4 as replay does.
 from __future__ import annotations
 
 import heapq
+import math
 import mmap
 import struct
 import sys
@@ -171,6 +172,18 @@ def frames_of(path: Path, ex: Export) -> Iterator[tuple]:
             n = newest = 0
             last = -1
             counts = ex.counts
+
+            def settled(before: float) -> Iterator[tuple]:
+                """The frames older than ``before`` (all: inf), oldest first; one that comes
+                after a later one already written (beyond the reorder window) is counted."""
+                nonlocal last
+                while heap and heap[0][0] < before:
+                    item = pop(heap)
+                    if item[0] < last:
+                        ex.out_of_order += 1
+                    else:
+                        last = item[0]
+                    yield item
             for ch, t, payload in _messages(buf, size, ex):
                 try:
                     fields = ch.decode(payload)
@@ -185,20 +198,8 @@ def frames_of(path: Path, ex: Export) -> Iterator[tuple]:
                 n += 1
                 if t > newest:
                     newest = t
-                while heap[0][0] < newest - REORDER_WINDOW_NS:
-                    item = pop(heap)
-                    if item[0] < last:
-                        ex.out_of_order += 1
-                    else:
-                        last = item[0]
-                    yield item
-            while heap:
-                item = pop(heap)
-                if item[0] < last:
-                    ex.out_of_order += 1
-                else:
-                    last = item[0]
-                yield item
+                yield from settled(newest - REORDER_WINDOW_NS)
+            yield from settled(math.inf)
 
 
 def export(path: Path, target: str) -> Export:
