@@ -92,7 +92,7 @@ def test_start_status_twice_stop_leaves_drive_idle_and_a_complete_log(d):
         assert key in b
     text = bowdend("status", "--socket", str(d / "b.sock"))
     assert text.returncode == 0
-    for word in ("state            running", "missed deadlines", "step_ns", "p99", "m=", "c_r=", "c_l=",
+    for word in ("state            running", "missed deadlines", "step time        p50 ", " µs at 1000 Hz", "p99", "m=", "c_r=", "c_l=",
                  "RMSE last 10 s", "faults           none", str(d / "run.mcap")):
         assert word in text.stdout
 
