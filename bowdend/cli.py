@@ -22,7 +22,7 @@ from bowdend.errors import EXIT_FAULT, EXIT_OK, EXIT_USAGE, BowdendError, Config
 
 # Commands whose only effect is what they print: a reader that went away (`| head`) is a
 # clean end for them, exit 0.
-OUTPUT_ONLY = frozenset({"check-config", "replay", "status"})
+OUTPUT_ONLY = frozenset({"check-config", "replay", "status", "scan", "layout"})
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -145,7 +145,8 @@ COMMANDS = {"run": cmd_run, "sim": cmd_sim, "check-config": cmd_check_config}
 # parsers and sets `func` (args -> exit code) as their default. Imported lazily so a
 # missing optional dependency of one command never breaks the others.
 COMMAND_MODULES = ("bowdend.analysis.replay", "bowdend.analysis.identify", "bowdend.service.commands",
-                   "bowdend.service.send")
+                   "bowdend.service.send", "bowdend.service.install", "bowdend.live.layout",
+                   "bowdend.service.scan")
 
 
 def _register_modules(parser: argparse.ArgumentParser) -> None:
@@ -200,10 +201,10 @@ def _check_duration(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    events.configure()          # first: under the journal, even a usage error gets its priority
     parser = _parser()
     _register_modules(parser)
     args = parser.parse_args(argv)
-    events.configure()
     problem = _check_duration(args)
     if problem:
         print(f"bowdend: {problem}", file=sys.stderr)

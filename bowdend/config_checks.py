@@ -18,18 +18,22 @@ from bowdend.config_schema import EMBEDDED, Config
 from bowdend.errors import BowdendError, ConfigError
 
 
-def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: str) -> Any:
+def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: str, sim: bool = False) -> Any:
+    """The section's protocol settings, built from its extra keys by the protocol's SETTINGS
+    dataclass; ``sim``: the config runs the simulated rig, so the protocol needs a simulated
+    node too. A plugin that cannot be used is a ConfigError naming it (exit 2)."""
     from bowdend.drivers import registry
     from bowdend.drivers.base import settings_of
-    if section.protocol not in table:
-        raise ConfigError(file, f"{prefix}.protocol",
-                          f"{_short(section.protocol)} is not one of {', '.join(table)}")
-    adapter = registry.load(table, section.protocol)
+    name = section.protocol
+    adapter = plugin_class(table, name, file, f"{prefix}.protocol")
+    plugin = name not in table
+    if sim and plugin:      # every built-in protocol has its simulated node (test_plugin_registry checks)
+        plugin_class(registry.SIM_OF[table.group], name, file, f"{prefix}.protocol", table)
     ids = getattr(adapter, "NODE_IDS", None)
     node_id = getattr(section, "node_id", None)
     if ids is not None and node_id is not None and not ids[0] <= node_id <= ids[1]:
         raise ConfigError(file, f"{prefix}.node_id",
-                          f"{node_id} is outside the {section.protocol} node ids {ids[0]}..{ids[1]}")
+                          f"{node_id} is outside the {name} node ids {ids[0]}..{ids[1]}")
     settings_cls = settings_of(adapter)
     known = [f.name for f in dataclasses.fields(section)
              if not f.metadata.get("internal") and not f.metadata.get("extra")] + \
@@ -39,7 +43,7 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
             close = difflib.get_close_matches(str(key), known, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ConfigError(file, f"{prefix}.{key}",
-                              f"unknown key for protocol {section.protocol!r}{hint}")
+                              f"unknown key for protocol {name!r}{hint}")
     extra = dict(section.extra)
     base = Path(file).parent if file != EMBEDDED else Path.cwd()
     for key in getattr(settings_cls, "PATHS", ()):
@@ -52,6 +56,29 @@ def _protocol_settings(section: Any, table: dict[str, str], file: str, prefix: s
         raise
     except (BowdendError, ValueError, OSError) as exc:   # the protocol's own checks (files it reads)
         raise ConfigError(file, prefix, str(exc)) from None
+    except Exception as exc:
+        if not plugin:
+            raise       # a bug of bowdend's own: its traceback is wanted
+        raise ConfigError(file, prefix, f"{registry.origin(table, name)}: its settings "
+                          f"{settings_cls.__name__} failed: {type(exc).__name__}: {exc}") from None
+
+
+def plugin_class(table: Any, name: str, file: str, key: str, adapters: Any = None) -> Any:
+    """registry.load as a ConfigError (the config's key ``key``) naming the plugin when it does
+    not load or does not keep the contract, or listing the protocols there are when nobody
+    provides ``name``. ``adapters``: ``table`` is the simulated nodes of these adapters."""
+    from bowdend.drivers import registry
+    try:
+        return registry.load(table, name)
+    except KeyError:
+        if adapters is not None or table.group.startswith("bowdend.sim_"):
+            what = registry.origin(adapters, name) if adapters is not None else repr(name)
+            raise ConfigError(file, key, f"{what} brings no simulated node (entry point group {table.group}): "
+                              "set sim.enabled false to run it on a real bus") from None
+        raise ConfigError(file, key, f"{_short(name)} is not one of {', '.join(registry.names(table))} (a plugin's "
+                          f"protocol needs its package installed: entry point group {table.group})") from None
+    except registry.PluginError as exc:
+        raise ConfigError(file, key, str(exc)) from None
 
 
 def _cross_checks(cfg: Config, file: str, in_axes: bool = False) -> None:

@@ -59,15 +59,9 @@ _PART = re.compile(r"^(?P<root>.*)-(?P<n>\d{4})$")
 
 
 def require_pyarrow() -> tuple[Any, Any]:
-    """(pyarrow, pyarrow.parquet), or the one-line install hint as a UsageError (exit 2).
-
-    A local equivalent of Part K's ``bowdend.extras.require`` until that lands."""
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:
-        raise UsageError("--parquet needs pyarrow: pip install 'bowdend[parquet]'") from None
-    return pa, pq
+    """(pyarrow, pyarrow.parquet), or the one-line install hint as a UsageError (exit 2)."""
+    from bowdend.extras import require
+    return require("pyarrow", "parquet", "--parquet"), require("pyarrow.parquet", "parquet", "--parquet")
 
 
 @dataclass

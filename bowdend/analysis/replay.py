@@ -8,6 +8,7 @@
     bowdend replay LOG.mcap --verify             re-run the controller on the logged inputs; exit 1
                                                  and name the first tick whose command differs
     bowdend replay LOG.mcap --csv out.csv        the tick table as CSV
+    bowdend replay LOG.mcap --candump out.log    the raw CAN frames (log.frames: true) as a candump -L log
     bowdend replay LOG.mcap --set controller.gamma=0.2 --plant fit|sim
                                                  what-if: close the loop offline on a plant model
     bowdend replay logs/                         every *.mcap in a folder, one row each
@@ -215,7 +216,9 @@ def _one(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = No
     if report["damaged"]:
         code = EXIT_DAMAGED
     if args.csv:
-        write_csv(table, output_path(args.csv, table.axis, several))
+        out = output_path(args.csv, table.axis, several)
+        write_csv(table, out)
+        _wrote(out, f"CSV, {len(table)} ticks")
     after = None
     if args.set or args.plant:
         from bowdend.analysis import whatif
@@ -224,8 +227,15 @@ def _one(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = No
         after = w
     if args.plot:
         from bowdend.analysis import plots
-        plots.save(table, output_path(args.plot, table.axis, several), whatif=after)
+        out = output_path(args.plot, table.axis, several)
+        plots.save(table, out, whatif=after)
+        _wrote(out, "plot")
     return report, code
+
+
+def _wrote(path: str | Path, what: str) -> None:
+    """Where a file went (stderr: stdout stays the report, JSON with --json)."""
+    print(f"wrote {path} ({what})", file=sys.stderr)
 
 
 def _log(path: Path, args: argparse.Namespace, cache: dict[Any, Any] | None = None) -> list[tuple[dict[str, Any], int]]:
@@ -266,6 +276,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not args.path:
         raise UsageError("replay needs a log FILE or DIR (or --compare A.mcap B.mcap …)")
     target = Path(args.path)
+    if args.candump:
+        from bowdend.analysis import candump
+        if target.is_dir():
+            raise UsageError("--candump takes one log FILE, not a folder")
+        return candump.cmd(target, args.candump)
     if target.is_dir():
         if args.plot or args.csv or args.set or args.plant:
             raise UsageError("--plot, --csv, --set and --plant take one log FILE, not a folder")
@@ -319,6 +334,8 @@ def register(sub: Any) -> None:
     p.add_argument("--csv", metavar="OUT.csv", help="export the tick table")
     p.add_argument("--parquet", metavar="OUT", help="export the ticks as Parquet (needs pyarrow): a log to one "
                    "file, a folder of logs to a dataset partitioned by log (OUT/log=<run>/part-NNNN.parquet)")
+    p.add_argument("--candump", metavar="OUT.log", help="export the raw CAN frames (a log of log.frames: true) "
+                   "as a candump -L log, in time order over every bus ('-': standard output)")
     p.add_argument("--axis", metavar="NAME", help="a log of several axes (axes: config): report only this axis "
                    "(default: every axis, one row each)")
     p.add_argument("--window", type=float, metavar="S", help="window for the per-window RMSE/peak (default: auto)")

@@ -7,7 +7,7 @@ gives for one axis, which a test holds it to); for several axes each axis gets i
 reference-vs-joint, estimates and motor-vs-joint plots, and the tracking error of every axis
 shares one plot (one series per axis), so the cables can be compared at a glance.
 
-    python -m bowdend.live.layout -c CONFIG [-o FILE]      # the layout for that config's axes
+    bowdend layout -c CONFIG [-o FILE]      # the layout for that config's axes
 """
 
 from __future__ import annotations
@@ -117,25 +117,48 @@ def text(layout: dict[str, Any]) -> str:
     return json.dumps(layout, indent=2, ensure_ascii=False) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="Write the Foxglove layout for a config's axes.")
+def register(sub: Any) -> None:
+    """``bowdend layout [-c CONFIG] [-o FILE]`` (bowdend.cli's COMMAND_MODULES)."""
+    p = sub.add_parser("layout", help="write the Foxglove layout for a config's axes (live view and logs)",
+                       description="Write the Foxglove layout (Layouts -> Import from file) for a config's axes: "
+                                   "one column of plots per axis and the tracking error of every axis in one plot.")
+    _arguments(p)
+    p.set_defaults(func=_run)
+
+
+def _arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("-c", "--config", help="YAML config (default: the embedded simulated rig, one axis)")
     ap.add_argument("-o", "--output", help="file to write (default: stdout)")
-    args = ap.parse_args(argv)
+
+
+def _run(args: argparse.Namespace) -> int:
     from bowdend import config
-    from bowdend.errors import BowdendError
+    from bowdend.errors import UsageError
+    cfg = config.load(args.config)          # a ConfigError is the CLI's: one line, exit 2
+    out = text(build([a.name for a in cfg.axes] if cfg.multi else None))
+    if not args.output:
+        sys.stdout.write(out)
+        return 0
     try:
-        cfg = config.load(args.config)
+        with open(args.output, "w", encoding="utf-8") as f:
+            f.write(out)
+    except OSError as exc:
+        raise UsageError(f"cannot write the layout to {args.output}: {exc.strerror or exc}") from None
+    print(f"wrote {args.output} (Foxglove layout, {len(cfg.axes)} {'axes' if len(cfg.axes) > 1 else 'axis'})",
+          file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bowdend.live.layout``: the same as ``bowdend layout``."""
+    from bowdend.errors import BowdendError
+    ap = argparse.ArgumentParser(prog="bowdend layout", description="Write the Foxglove layout for a config's axes.")
+    _arguments(ap)
+    try:
+        return _run(ap.parse_args(argv))
     except BowdendError as exc:
         print(f"bowdend: {exc}", file=sys.stderr)
         return 2
-    out = text(build([a.name for a in cfg.axes] if cfg.multi else None))
-    if args.output:
-        with open(args.output, "w", encoding="utf-8") as f:
-            f.write(out)
-    else:
-        sys.stdout.write(out)
-    return 0
 
 
 if __name__ == "__main__":

@@ -14,17 +14,19 @@ from typing import Callable
 
 from bowdend.service.control_socket import NotRunning, request
 from bowdend.errors import DaemonError
-from bowdend.textfmt import delay_line, estimate_cells, preview_cell
+from bowdend.extras import require
+from bowdend.textfmt import delay_line, estimate_cells, micros, preview_cell
 from bowdend.textfmt import number as _f
 
 DEFAULT_INTERVAL_S = 0.25
+NEEDS = ("rich", "watch", "status --watch")     # module, extra, what (bowdend.extras)
 
 
 
 
 def render(reply: dict | None, *, error: str | None = None, source: str = ""):
     """The dashboard for one status reply (a rich Table); `error` when the last poll failed."""
-    from rich.table import Table
+    Table = require("rich.table", *NEEDS[1:]).Table
     st = (reply or {}).get("status", {})
     table = Table(title=f"bowdend {source}".strip(), show_header=False, box=None, pad_edge=False)
     table.add_column("key", style="bold")
@@ -40,7 +42,7 @@ def render(reply: dict | None, *, error: str | None = None, source: str = ""):
     table.add_row("rate", _f(rate, '.1f', ' Hz') if rate is not None else "n/a")
     missed = st.get("missed")
     table.add_row("missed deadlines", f"[{'red' if missed else 'green'}]{missed}[/]")
-    table.add_row("step_ns", f"p50 {_f(st.get('step_ns_p50'), '.0f')}  p99 {_f(st.get('step_ns_p99'), '.0f')}")
+    table.add_row("step time", f"p50 {micros(st.get('step_ns_p50'))}  p99 {micros(st.get('step_ns_p99'))}")
     axes = st.get("axes") if isinstance(st.get("axes"), list) else None
     if axes:
         for a in axes:          # one row per axis: the faulting one in red
@@ -81,7 +83,7 @@ def watch(sock: str | Path, *, interval: float = DEFAULT_INTERVAL_S, timeout: fl
     """Refresh the dashboard every `interval` s until Ctrl-C, the daemon stops, or
     `count` polls. Returns the number of successful polls. A failed poll is shown and
     retried; a daemon that is gone ends the watch (NotRunning propagates if it never ran)."""
-    from rich.live import Live
+    Live = require("rich.live", *NEEDS[1:]).Live
     rate = _Rate()
     ok = 0
     polls = 0

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import numpy as np
 import pytest
+
+from tests.support.net import netns_problem
 
 from bowdend.log.reader import read_ticks
 from bowdend.log.schema import Phase
@@ -38,9 +40,25 @@ def test_sigint_is_a_clean_stop_with_a_complete_log(tmp_path):
     log = tmp_path / "sig.mcap"
     proc = subprocess.Popen(bowdend_cmd("run", "--log", str(log), "--json", "--set", "loop.priority=null"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    time.sleep(2.5)
+    # SIGINT once the loop runs (on a loaded machine the imports alone can take seconds)
+    lines: list[str] = []
+    started = threading.Event()
+
+    def follow() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if '"phase": "running"' in line:
+                started.set()
+    reader = threading.Thread(target=follow, daemon=True)
+    reader.start()
+    assert started.wait(60), "".join(lines)
+    time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    out = proc.stdout.read() if proc.stdout else ""
+    proc.wait(30)
+    reader.join(10)
+    err = "".join(lines)
     assert proc.returncode == 0, err
     import json
     summary = json.loads(out)
@@ -60,17 +78,7 @@ def test_check_config_ok_and_bad(tmp_path):
     assert p.returncode == 2 and "joint.node_id" in p.stderr and str(bad) in p.stderr
 
 
-def _netns_ok() -> str | None:
-    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "needs Linux with unshare and ip"
-    r = subprocess.run(["unshare", "-n", "true"], capture_output=True)
-    if r.returncode != 0:
-        return f"network namespaces not permitted here: {r.stderr.decode().strip()}"
-    try:
-        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
-    except ImportError:
-        return "msgpack not installed (pip install bowdend[udp])"
-    return None
+_netns_ok = netns_problem
 
 
 @pytest.mark.netns

@@ -137,7 +137,7 @@ def _axis(name, rmse, fault=None, sp=None):
 
 
 def test_summary_of_two_axes_has_a_row_each_and_names_the_faulting_one():
-    r = RunResult(ticks=3000, running_ticks=2900, missed=2, step_ns_p50=40000, step_ns_p99=90000,
+    r = RunResult(ticks=3000, running_ticks=2900, missed=2, rate_hz=1000.0, step_ns_p50=40000, step_ns_p99=90000,
                   drive_idle=True, fault="axis knee: joint position 0.5000 rad outside safety.joint_limits",
                   fault_axis="knee", commanded=True)
     r.axes = [_axis("hip", 1e-3), _axis("knee", 2e-2, fault=r.fault, sp={"received": 5})]
@@ -150,7 +150,7 @@ def test_summary_of_two_axes_has_a_row_each_and_names_the_faulting_one():
         "  axis  RMSE       last half  peak       m       c_r      c_l      preview       reference",
         "  hip   1.000e-03  5.000e-04  2.000e-03  1.0000  +0.0500  -0.0400  12.5 ms auto  sine",
         "  knee  2.000e-02  1.000e-02  4.000e-02  1.0000  +0.0500  -0.0400  12.5 ms auto  sine       FAULT",
-        "step_ns          p50 40000, p99 90000 (0 of 5800 axis steps prepared in the spin)",
+        "step time        p50 40.0 µs, p99 90.0 µs at 1000 Hz (0 of 5800 axis steps prepared in the spin)",
         "drive idle       yes",
         "log              (none)",
         "setpoints        knee: received 5",
@@ -277,6 +277,19 @@ def test_a_layout_of_several_axes_plots_every_axis_channel(names):
 def test_the_committed_layout_of_the_issues_example_is_the_built_one():
     assert layout.text(layout.build(["hip", "knee"])) == \
         (REPO / "config" / "foxglove-layout-hip-knee.json").read_text(encoding="utf-8")
+
+
+def test_bowdend_layout_writes_the_layout_of_a_configs_axes(tmp_path, capsys):
+    from bowdend import cli
+    out = tmp_path / "layout.json"
+    assert cli.main(["layout", "-c", str(REPO / "config" / "sim-two-axes.yaml"), "-o", str(out)]) == 0
+    assert out.read_text(encoding="utf-8") == layout.text(layout.build(["hip", "knee"]))
+    assert f"wrote {out} (Foxglove layout, 2 axes)" in capsys.readouterr().err
+    assert cli.main(["layout"]) == 0                                   # the embedded default: one axis
+    assert capsys.readouterr().out == (REPO / "config" / "foxglove-layout.json").read_text(encoding="utf-8")
+    assert cli.main(["layout", "-o", str(tmp_path / "no" / "dir" / "x.json")]) == 2
+    assert "cannot write the layout" in capsys.readouterr().err
+    assert cli.main(["layout", "-c", str(tmp_path / "missing.yaml")]) == 2
 
 
 class FoxSink:

@@ -145,7 +145,7 @@ def test_protocol_settings_errors_exit_2_and_paths_are_relative_to_the_config(tm
     (tmp_path / "sub").mkdir()
     dbc_src = REPO / "tests" / "data" / "bowden_rig.dbc"
     (tmp_path / "sub" / "rig.dbc").write_text(dbc_src.read_text())
-    good = (REPO / "config" / "rig-dbc.yaml").read_text().replace("../tests/data/bowden_rig.dbc", "sub/rig.dbc")
+    good = (REPO / "config" / "rig-dbc.yaml").read_text().replace("dbc: bowden_rig.dbc", "dbc: sub/rig.dbc")
     p = tmp_path / "rig.yaml"
     p.write_text(good)
     cfg = config.load(p)
