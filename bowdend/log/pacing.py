@@ -28,6 +28,9 @@ _PACE_MARGIN_NS = 100_000
 # The log writer process (encoded records) keeps also out of the loop's spin before a deadline
 # (loop.spin_us, 200 µs by default, plus its wake-up).
 _LOOP_LEAD_NS = 250_000
+# Records waiting beyond which the writer catches up unpaced (~0.5 s of one axis at 1 kHz with
+# its preview; the pipe's batches alone are 16).
+_PACE_BACKLOG = 1024
 _TICK_FIELDS = len(schema.FIELDS)
 # Encoded records (the log writer process: (kind, CDR payload)): where a tick payload holds the
 # fields pacing reads. A tick of any axis has kind TICK in its low bits (bowdend.log.sink).
@@ -77,7 +80,12 @@ class _PacedDrain:
     _t_ns: Callable[[Any], int | None]     # TickLogWriter's: the t_ns of a queued record
 
     def _drain(self, n: int, pace: bool) -> None:
-        """Write the ``n`` oldest queued records, in small sub-batches when pacing."""
+        """Write the ``n`` oldest queued records, in small sub-batches when pacing. A backlog of
+        more than ``_PACE_BACKLOG`` records is written unpaced: pacing must never cost throughput
+        (a writer that cannot keep up within the loop's windows, e.g. several axes with raw frames,
+        would otherwise fall behind until the queue drops records)."""
+        if n > _PACE_BACKLOG:
+            pace = False
         q = self._q
         pop = q.popleft
         sink = self._sink

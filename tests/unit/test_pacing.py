@@ -99,3 +99,27 @@ def test_the_paced_writer_process_keeps_up_with_a_live_1khz_loop(tmp_path):
         st = w.close()
         assert st.error is None and st.dropped == 0 and st.written == 800 * n
         assert read_ticks(path)["tick"].tolist() == list(range(800 * n))
+
+
+def test_a_backlog_is_written_unpaced(tmp_path, monkeypatch):
+    """Pacing never costs throughput: more than _PACE_BACKLOG records waiting are written at once,
+    without waiting for the loop's windows; a normal batch is paced."""
+    waits: list[int] = []
+    # the writer thread sleeps (flush_interval 60 s, nothing wakes it): this test drains by hand
+    w = TickLogWriter(tmp_path / "b.mcap", metadata={"config": "x"}, encoded=True, flush_interval=60.0)
+    w.start()
+    monkeypatch.setattr(w, "_wait_for_window", lambda k, finishing: waits.append(k))
+    try:
+        t0 = time.monotonic_ns()
+        n = pacing._PACE_BACKLOG + 100
+        for i in range(n):
+            w._q.append((TICK, schema.encode(tick(i, t0 + i * PERIOD))))
+        w._drain(n, pace=True)
+        assert waits == [] and not w._q
+        for i in range(n, n + 16):
+            w._q.append((TICK, schema.encode(tick(i, t0 + i * PERIOD))))
+        w._drain(16, pace=True)
+        assert sum(waits) == 16 and not w._q
+    finally:
+        st = w.close()
+    assert st.error is None and st.written == n + 16
