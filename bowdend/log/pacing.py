@@ -37,10 +37,10 @@ _TICK_FIELDS = len(schema.FIELDS)
 _HDR = len(schema.CDR_HEADER)
 _TICK_T = struct.Struct("<Q")
 _I64 = struct.Struct("<q")
-_OFF_TICK = _HDR + schema.DTYPE.fields["tick"][1]
+_OFF_TICK = _HDR + schema._offset(schema.DTYPE, "tick")
 _OFF_T = schema.T_NS_OFFSET
-_OFF_LATE = _HDR + schema.DTYPE.fields["wake_late_ns"][1]
-_OFF_STEP = _HDR + schema.DTYPE.fields["step_ns"][1]
+_OFF_LATE = _HDR + schema._offset(schema.DTYPE, "wake_late_ns")
+_OFF_STEP = _HDR + schema._offset(schema.DTYPE, "step_ns")
 _TICK_SIZE = _HDR + schema.DTYPE.itemsize
 
 
