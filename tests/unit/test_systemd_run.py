@@ -104,8 +104,12 @@ class Machine:
         (units / "sys-subsystem-net-devices-can0.device.d").mkdir()
         (units / "sys-subsystem-net-devices-can0.device.d" / "timeout.conf").write_text("[Unit]\nJobTimeoutSec=3s\n")
         py = "/opt/venv/bin/python"
+        site = sysconfig.get_paths()["purelib"]
+        # The checkout and its venv, seen by the service at their own paths: a checkout under /tmp
+        # (CI's clean clone) is hidden by the unit's PrivateTmp=yes otherwise. Read-only, as the
+        # unit's ProtectSystem=strict leaves any installed bowdend.
         common = ("[Unit]\nDefaultDependencies=no\n[Service]\nEnvironment=LD_LIBRARY_PATH=/opt/py/lib\n"
-                  "ExecStart=\n")
+                  f"BindReadOnlyPaths=-{REPO} -{site}\nExecStart=\n")
         (units / "bowdend.service.d" / "test.conf").write_text(
             common + f"ExecStart={py} -m bowdend.cli start --foreground --socket-group bowdend "
             "--set loop.priority=50 --set loop.lock_memory=true --set safety.max_missed=1.0\n"
@@ -125,7 +129,6 @@ class Machine:
         group = Path("/etc/group").read_text() + "bowdend:x:64990:\n"
         (r / "passwd").write_text(passwd)
         (r / "group").write_text(group)
-        site = sysconfig.get_paths()["purelib"]
         ver = f"python{sys.version_info.major}.{sys.version_info.minor}"
         script = textwrap.dedent(f"""\
             set -e
