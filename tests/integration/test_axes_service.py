@@ -206,10 +206,11 @@ def test_two_stream_axes_each_fed_on_its_own_port(tmp_path):
 
     def during(d):
         with SetpointSender("127.0.0.1", ports[0]) as a, SetpointSender("127.0.0.1", ports[1]) as b:
-            end = time.monotonic() + 1.5
+            start = time.monotonic()
+            end = start + 1.5
             n = 0
             while time.monotonic() < end:
-                k = min(1.0, n / 500)                   # ramp there, then hold
+                k = min(1.0, (time.monotonic() - start) / 1.0)     # ramp there in 1 s, then hold
                 a.send(goal[0] * k)
                 b.send(goal[1] * k)
                 n += 1

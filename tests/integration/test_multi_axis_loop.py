@@ -142,8 +142,9 @@ def test_a_file_reference_on_one_axis_ends_the_run_when_it_ends(tmp_path):
     d, r, rig = run_with_rigs(cfg, 10.0)
     assert r.fault is None and r.drive_idle
     assert r.stop_reason.startswith("reference ended")
-    # the file's 1.5 s and the 0.2 s hold, on the tick grid: not the 10 s of --duration
-    assert 1.6 <= r.running_ticks / 1000 <= 1.9, r.running_ticks
+    # the file's 1.5 s and the 0.2 s hold, on the tick grid: not the 10 s of --duration (the ticks
+    # run plus those a slow host skipped: the file plays by deadline, skipped ticks included)
+    assert r.running_ticks <= 1900 and r.running_ticks + r.missed >= 1600, (r.running_ticks, r.missed)
     assert d.axes[1].stats.summary().rmse < 0.02 and d.axes[0].stats.summary().rmse < 0.02
 
 

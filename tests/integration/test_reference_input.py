@@ -149,8 +149,8 @@ def test_a_setpoint_is_in_the_command_of_the_tick_it_arrived(streamed):
         checked += 1
         same += r["target"][i] == pos
     # how many arrive depends on the sender's 1 ms sleeps on a loaded host (~800 idle, ~400
-    # on a busy VM): enough ticks to mean something, and every one of them exact
-    assert checked > 200 and same == checked
+    # on a busy VM, 156 in one CI run): enough ticks to mean something, and every one of them exact
+    assert checked > 100 and same == checked
 
 
 def test_silence_holds_flagged_and_the_resume_stays_within_the_bounds(streamed):

@@ -227,6 +227,7 @@ def test_every_call_of_a_real_run_is_in_the_filter(tmp_path):
     trace = tmp_path / "trace"
     p = subprocess.run(["strace", "-f", "-qq", "-o", str(trace), *BOWDEND, "run", "--duration", "2",
                         "--set", "loop.priority=50", "--set", "loop.lock_memory=true",
+                        "--set", "safety.max_missed=1.0",       # strace slows the loop: not what is tested
                         "--log", str(tmp_path / "r.mcap")],
                        capture_output=True, text=True, timeout=180, cwd=tmp_path, stdin=subprocess.DEVNULL)
     assert p.returncode == 0, p.stderr[-2000:]
