@@ -77,7 +77,7 @@ class Buses:
     def frame_buses(self) -> list[FrameBus]:
         """The buses whose frames the log records (none without log.frames), in the loop's
         order: each named after its channel (``can0``), the python-can arguments as JSON."""
-        if not getattr(self.cfg.log, "frames", False):
+        if not self.cfg.log.frames:
             return []
         return [FrameBus(name, json.dumps(self._args[k], sort_keys=True, default=repr))
                 for name, k in zip(bus_names([self._args[k] for k in self.keys]), self.keys)]
@@ -85,7 +85,7 @@ class Buses:
     def record_frames(self, writer: Any) -> None:
         """Record every bus's frames (the emergency stop's sends too) so that :meth:`log_frames`
         hands each tick's to ``writer.frame_port(i)``; nothing without log.frames."""
-        if not self.frame_buses() or self.recording:
+        if not self.cfg.log.frames or self.recording:
             return
         for i, io in enumerate(self.ios):
             io.record()

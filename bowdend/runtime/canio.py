@@ -105,6 +105,11 @@ class FrameIO:
         if self.rx_log is None:
             self.rx_log, self.tx_log = [], []
 
+    def _trim(self, log: list) -> None:
+        """Keep the first MAX_PENDING frames of a log the writer has not taken; count the rest."""
+        self.frames_lost += len(log) - MAX_PENDING
+        del log[MAX_PENDING:]
+
     def _raise_fault(self, reason: str) -> None:
         if self.fault is None:
             self.fault = reason
@@ -112,8 +117,7 @@ class FrameIO:
     def send(self, frames: list[can.Message]) -> None:
         log = self.tx_log
         if log is not None and len(log) > MAX_PENDING:
-            self.frames_lost += len(log) - MAX_PENDING
-            del log[MAX_PENDING:]
+            self._trim(log)
         for f in frames:
             # Interfaces that echo our own frames (udp_multicast) must not count them as unknown.
             self.routes.setdefault(route_key_of(f), _ignore)
@@ -136,8 +140,7 @@ class FrameIO:
             self._window_tick, self._window_errors = tick, 0
         recv, routes, log = self.bus.recv, self.routes, self.rx_log
         if log is not None and len(log) > MAX_PENDING:     # a flood, or a long safe stop
-            self.frames_lost += len(log) - MAX_PENDING
-            del log[MAX_PENDING:]
+            self._trim(log)
         for n in range(MAX_DRAIN):
             try:
                 msg = recv(timeout=0)
