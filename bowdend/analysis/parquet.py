@@ -51,6 +51,8 @@ from bowdend.log.sink import AXIS_METADATA_PREFIX, METADATA_NAME
 META_KEY = "bowdend.metadata"
 SOURCE_KEY = "bowdend.source"
 COMPRESSION = "zstd"
+#: Ticks per row group: a batch the writer thread writes while the reader reads the next one.
+ROW_GROUP = 1 << 18
 #: Options that analyse or plot: --parquet exports and does nothing else.
 _NOT_WITH = (("compare", "--compare"), ("plot", "--plot"), ("csv", "--csv"), ("verify", "--verify"),
              ("set", "--set"), ("plant", "--plant"), ("json", "--json"), ("window", "--window"),
@@ -86,13 +88,27 @@ def _const(pa: Any, value: str | None, n: int) -> Any:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value], pa.string()))
 
 
-def _period(table: TickTable) -> float | None:
-    """The loop period: the log's ``period_s``, else from ``t_ns`` and ``tick`` (older logs)."""
-    from bowdend.log.metadata import period_s
+def _meta_period(meta: dict[str, str]) -> float | None:
+    """The log's ``period_s`` metadata, if it is a period."""
     try:
-        p = float(period_s(table))
-    except (TypeError, ValueError, OverflowError):
+        p = float(meta["period_s"])
+    except (KeyError, TypeError, ValueError, OverflowError):
         return None
+    return p if math.isfinite(p) and p > 0 else None
+
+
+def _period(meta: dict[str, str], columns: list[dict[str, np.ndarray]]) -> float | None:
+    """The loop period: the log's ``period_s``, else (older logs) from ``t_ns`` and ``tick`` of the
+    first and last tick, as :func:`bowdend.log.metadata.period_s` reads it."""
+    p = _meta_period(meta)
+    if p is None:
+        first = next((c for c in columns if len(c["tick"])), None)
+        last = next((c for c in reversed(columns) if len(c["tick"])), None)
+        p = 1e-3
+        if first is not None and last is not None:
+            k0, k1 = int(first["tick"][0]), int(last["tick"][-1])
+            if k1 > k0 and (first is not last or len(first["tick"]) > 1):
+                p = (int(last["t_ns"][-1]) - int(first["t_ns"][0])) / (k1 - k0) / 1e9
     return p if math.isfinite(p) and p > 0 else None
 
 
@@ -112,47 +128,34 @@ def schema(pa: Any, with_log: bool) -> Any:
     return pa.schema(cols)
 
 
-def axis_table(pa: Any, table: TickTable, log: str | None) -> Any:
-    """The ticks of one axis as an Arrow table of :func:`schema` (numeric columns not copied)."""
-    n = len(table)
-    meta = table.metadata.get(METADATA_NAME, {})
+def arrow_batch(pa: Any, columns: dict[str, np.ndarray], log_time: np.ndarray, log: str | None, axis: str,
+                meta: dict[str, str], period: float | None) -> Any:
+    """Ticks of one axis as an Arrow table of :func:`schema` (numeric columns not copied)."""
+    n = len(log_time)
     arrays = [_const(pa, log, n)] if log is not None else []
-    arrays.append(_const(pa, table.axis, n))
+    arrays.append(_const(pa, axis, n))
     for name, typ in FIELDS:
-        arrays.append(pa.array(table[name], type=getattr(pa, typ)()))
-    arrays.append(pa.array(table.log_time.view(np.int64) // 1000, type=pa.timestamp("us", tz="UTC")))
+        arrays.append(pa.array(columns[name], type=getattr(pa, typ)()))
+    arrays.append(pa.array(log_time.view(np.int64) // 1000, type=pa.timestamp("us", tz="UTC")))
     arrays.append(_const(pa, meta.get("version"), n))
     arrays.append(_const(pa, _mode(meta), n))
-    period = _period(table)
     arrays.append(pa.nulls(n, pa.float64()) if period is None else pa.array(np.full(n, period)))
     return pa.Table.from_arrays(arrays, schema=schema(pa, log is not None))
 
 
-def file_metadata(tables: list[TickTable], source: str) -> dict[str, str]:
+def file_metadata(metadata: dict[str, dict[str, str]], source: str) -> dict[str, str]:
     """The log's metadata records as the file's key-value metadata. A log of several axes has
-    each axis's controller keys in its ``bowdend/axis/<name>`` record; ``load`` merged the
-    first axis's into ``bowdend``, which is undone here so the record is the log's own."""
+    each axis's controller keys in its ``bowdend/axis/<name>`` record; a table ``load`` returns has
+    the first axis's merged into ``bowdend``, which is undone here so the record is the log's own."""
     from bowdend.log.metadata import AXIS_KEYS
-    records = {k: dict(v) for k, v in tables[0].metadata.items()} if tables else {}
+    records = {k: dict(v) for k, v in metadata.items()}
     if any(k.startswith(AXIS_METADATA_PREFIX) for k in records) and METADATA_NAME in records:
         records[METADATA_NAME] = {k: v for k, v in records[METADATA_NAME].items() if k not in AXIS_KEYS}
     return {META_KEY: json.dumps(records, sort_keys=True), SOURCE_KEY: source}
 
 
-def read_log(path: Path, axis: str | None) -> tuple[list[TickTable], list[str]]:
-    """Every axis of a log (or the one ``axis`` names), in the log's order, and the reader's notes."""
-    from bowdend.analysis.axes import names
-    from bowdend.log.load import load
-    tables, notes = [], []
-    for name in names(path, axis):
-        table, n = load(path, axis=name)
-        tables.append(table)
-        notes += [w for w in n if w not in notes]
-    return tables, notes
-
-
 def write_options(names: list[str]) -> dict[str, Any]:
-    """``pq.write_table`` options: zstd; dictionary (RLE) encoding for the text columns and the
+    """Parquet writer options: zstd; dictionary (RLE) encoding for the text columns and the
     few-valued ``flags``/``phase``, byte-stream-split for the floats and delta encoding for the
     monotonic integers. On a 1 M-tick log that writes ~3x faster than zstd's defaults and ~20 %
     smaller (tests/bench/bench_parquet.py); pandas, Polars, DuckDB and Spark read all three."""
@@ -164,23 +167,118 @@ def write_options(names: list[str]) -> dict[str, Any]:
             "column_encoding": encoding, "write_statistics": True}
 
 
-def _table(pa: Any, tables: list[TickTable], log: str | None, source: str) -> Any:
-    """The axes' tables as one Arrow table with the log's metadata."""
-    parts = [axis_table(pa, t, log) for t in tables]
-    whole = pa.concat_tables(parts) if parts else schema(pa, log is not None).empty_table()
-    return whole.replace_schema_metadata(file_metadata(tables, source))
+class _Stream:
+    """One Parquet file written while its log is read. Each batch of ticks the reader hands over
+    becomes a row group, written on the writer thread (pyarrow releases the GIL) while the next
+    batch is read, so an export takes about as long as the read alone and holds two batches of
+    memory, whatever the log's length. A log without ``period_s`` metadata (older logs) keeps an
+    axis's batches until its last tick is read: that column is the whole axis's period. The file is
+    a hidden temporary one (the engines' globs and pyarrow's dataset discovery skip it) renamed
+    into place when complete; on any failure it is removed."""
+
+    def __init__(self, pa: Any, pq: Any, pool: ThreadPoolExecutor, dest: Path, log: str | None) -> None:
+        self.pa, self.pq, self.pool, self.dest, self.log = pa, pq, pool, dest, log
+        self.tmp = dest.with_name(f".{dest.name}.tmp")
+        self.writer: Any = None
+        self.pending: Future[None] | None = None
+        self.axis = ""
+        self.held: list[tuple[dict[str, np.ndarray], np.ndarray]] = []
+        self.meta: dict[str, str] = {}               # the axis's ``bowdend`` metadata
+        self.raw: dict[str, dict[str, str]] = {}     # every metadata record, as the log has them
+        self.source = ""
+
+    def read(self, path: Path, axis: str | None) -> tuple[list[TickTable], list[str]]:
+        """Every axis of ``path`` (or the one ``axis`` names) into the file, in the log's order."""
+        from bowdend.analysis.axes import names
+        from bowdend.log.load import load
+        tables, notes = [], []
+        self.source = str(path)
+        for name in names(path, axis):
+            self.axis, self.held = name, []
+            table, n = load(path, axis=name, batches=self.batch, batch_ticks=ROW_GROUP)
+            if self.held:
+                period = _period(self.meta, [c for c, _ in self.held])
+                for columns, log_time in self.held:
+                    self._put(arrow_batch(self.pa, columns, log_time, self.log, name, self.meta, period))
+                self.held = []
+            tables.append(table)
+            notes += [w for w in n if w not in notes]
+        return tables, notes
+
+    def batch(self, columns: dict[str, np.ndarray], log_time: np.ndarray, metadata: dict[str, dict[str, str]]) -> None:
+        from bowdend.log.load import axis_metadata
+        self.raw, self.meta = metadata, axis_metadata(metadata, self.axis)
+        if _meta_period(self.meta) is None or self.held:
+            self.held.append((columns, log_time))
+            return
+        self._put(arrow_batch(self.pa, columns, log_time, self.log, self.axis, self.meta,
+                              _period(self.meta, [columns])))
+
+    def _open(self, metadata: dict[str, dict[str, str]], source: str) -> None:
+        """The writer, its schema carrying the log's metadata (pyarrow reads it back from there)."""
+        sch = schema(self.pa, self.log is not None).with_metadata(file_metadata(metadata, source))
+        self.writer = self.pq.ParquetWriter(self.tmp, sch, **write_options(sch.names))
+
+    def _put(self, table: Any) -> None:
+        # Called from inside the reader: a write error must not pass for a read error there.
+        try:
+            if self.writer is None:
+                self._open(self.raw, self.source)
+            if self.pending is not None:
+                self.pending.result()
+        except OSError as exc:
+            raise UsageError(f"{self.dest}: cannot write: {exc.strerror or exc}") from None
+        self.pending = self.pool.submit(self.writer.write_table, table)
+
+    def finish(self, tables: list[TickTable], source: str) -> None:
+        """Queue the file's end on the writer thread, after its last row group: the footer with
+        the log's metadata, the rename into place. :meth:`settle` waits for it."""
+        if self.writer is None:         # no tick at all: an empty file of the schema
+            self._open(tables[0].metadata if tables else {}, source)
+        self.pending = self.pool.submit(self._close)
+
+    def _close(self) -> None:
+        self.writer.close()
+        os.replace(self.tmp, self.dest)
+
+    def settle(self) -> None:
+        """The file in place; a write that failed is a UsageError and leaves no file."""
+        try:
+            if self.pending is not None:
+                self.pending.result()
+        except OSError as exc:
+            self.abort()
+            raise UsageError(f"{self.dest}: cannot write: {exc.strerror or exc}") from None
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        try:
+            if self.pending is not None:
+                self.pending.exception()
+            if self.writer is not None:
+                self.writer.close()
+        except Exception:        # noqa: BLE001 - the file is being thrown away
+            pass
+        self.tmp.unlink(missing_ok=True)
 
 
-def _write(pq: Any, whole: Any, dest: Path) -> None:
-    """Write one Parquet file atomically: a hidden temporary file (the engines' globs and
-    pyarrow's dataset discovery skip it) renamed into place."""
-    tmp = dest.with_name(f".{dest.name}.tmp")
+def _export(pa: Any, pq: Any, pool: ThreadPoolExecutor, path: Path, dest: Path, log: str | None,
+            axis: str | None) -> tuple[_Stream, list[TickTable], list[str]]:
+    """One log read into a Parquet file whose end is still queued (``settle()`` it): the stream,
+    the log's tables and notes. A failure leaves no file."""
+    stream = _Stream(pa, pq, pool, dest, log)
     try:
-        pq.write_table(whole, tmp, **write_options(whole.column_names))
-        os.replace(tmp, dest)
+        tables, notes = stream.read(path, axis)
+        stream.finish(tables, str(path))
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
+        stream.abort()
         raise UsageError(f"{dest}: cannot write: {exc.strerror or exc}") from None
+    except BaseException:
+        stream.abort()
+        raise
+    return stream, tables, notes
 
 
 def _damaged(tables: Iterable[TickTable]) -> bool:
@@ -195,9 +293,10 @@ def export_log(path: Path, out: Path, axis: str | None = None) -> Written:
     if out.is_dir():
         raise UsageError(f"--parquet {out}: a folder; one log goes to a file (OUT.parquet), a folder of logs to a "
                          "folder")
-    tables, notes = read_log(path, axis)
     out.parent.mkdir(parents=True, exist_ok=True)
-    _write(pq, _table(pa, tables, log_name(path), str(path)), out)
+    with ThreadPoolExecutor(1, thread_name_prefix="parquet-write") as pool:
+        stream, tables, notes = _export(pa, pq, pool, path, out, log_name(path), axis)
+        stream.settle()
     return Written(out, [str(path)], sum(len(t) for t in tables), [t.axis for t in tables], notes, _damaged(tables))
 
 
@@ -232,8 +331,8 @@ def partition(out: Path, run: str) -> Path:
 def export_dir(folder: Path, out: Path, axis: str | None = None) -> tuple[list[Written], list[str], int]:
     """Every run of a folder into the dataset at ``out``: (what was written, the errors, the exit
     code). A run's partition is replaced whole; other partitions in ``out`` are left as they are,
-    so a folder exported again adds its new runs. The next log is read while the last one is
-    written (pyarrow's writer releases the GIL): two logs in memory at most."""
+    so a folder exported again adds its new runs. Each log streams as :class:`_Stream` says, on one
+    writer thread: a few batches of ticks in memory at most."""
     pa, pq = require_pyarrow()
     if out.exists() and not out.is_dir():
         raise UsageError(f"--parquet {out}: a file; a folder of logs goes to a folder (a dataset partitioned by log)")
@@ -244,33 +343,47 @@ def export_dir(folder: Path, out: Path, axis: str | None = None) -> tuple[list[W
     errors: list[str] = []
     code = 0
     kept: list[tuple[Path, set[str]]] = []
+    last: tuple[_Stream, Written, set[str]] | None = None
+
+    def settle() -> None:        # the file before this one: in place, or its failure reported
+        nonlocal code
+        if last is None:
+            return
+        stream, w, keep = last
+        try:
+            stream.settle()
+        except UsageError as exc:
+            written.remove(w)
+            keep.discard(w.path.name)
+            errors.append(str(exc))
+            code = max(code, 1)
+            return
+        if w.damaged:
+            code = max(code, EXIT_DAMAGED)
+
     with ThreadPoolExecutor(1, thread_name_prefix="parquet-write") as pool:
-        pending: Future[None] | None = None
         for run, parts in found.items():
             dest = partition(out, run)
             keep: set[str] = set()
             kept.append((dest, keep))
             for index, path in parts:
+                target = dest / f"part-{index:04d}.parquet"
+                dest.mkdir(parents=True, exist_ok=True)
                 try:
-                    tables, notes = read_log(path, axis)
+                    stream, tables, notes = _export(pa, pq, pool, path, target, None, axis)
                 except UsageError as exc:
                     errors.append(str(exc))
                     code = max(code, 1)
                     continue
-                target = dest / f"part-{index:04d}.parquet"
-                dest.mkdir(parents=True, exist_ok=True)
-                whole = _table(pa, tables, None, str(path))
-                if pending is not None:
-                    pending.result()
-                pending = pool.submit(_write, pq, whole, target)
+                finally:
+                    settle()         # while this log was read, the last one's end was written
+                    last = None
                 keep.add(target.name)
-                w = Written(target, [str(path)], len(whole), [t.axis for t in tables], notes, _damaged(tables))
-                del tables, whole
+                w = Written(target, [str(path)], sum(len(t) for t in tables), [t.axis for t in tables], notes,
+                            _damaged(tables))
                 written.append(w)
-                if w.damaged:
-                    code = max(code, EXIT_DAMAGED)
-        if pending is not None:
-            pending.result()
+                last = stream, w, keep
+        settle()
     for dest, keep in kept:      # every new file is in place: the parts of an earlier export not written now go
         for old in dest.glob("part-*.parquet"):
             if old.name not in keep:

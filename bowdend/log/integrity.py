@@ -145,4 +145,5 @@ def data_crc_ok(buf: Any, data_end_pos: int, data_end_end: int) -> bool | None:
     (crc,) = _U32.unpack_from(buf, data_end_pos + 9)
     if not crc:
         return None
-    return zlib.crc32(buf[:data_end_pos]) == crc
+    with memoryview(buf) as whole, whole[:data_end_pos] as data:     # a view: no copy of the section
+        return zlib.crc32(data) == crc

@@ -23,11 +23,12 @@ from bowdend.errors import UsageError
 from bowdend.log import schema
 from bowdend.log.mcaprecords import _REC_HEAD, MAGIC, OP_CHANNEL, OP_HEADER, OP_METADATA, OP_SCHEMA, _Damaged
 from bowdend.log.reader import DamagedLogWarning, TickTable, TruncatedLogWarning, read_ticks
+from bowdend.log.ticktable import Batches
 from bowdend.log.schema import SCHEMA_NAME, TOPIC
 from bowdend.log.sink import AXIS_METADATA_PREFIX, DEFAULT_AXIS, METADATA_NAME
 from bowdend.log.tickdecode import _State
 
-__all__ = ["Layout", "axes", "layout", "resolve", "load"]
+__all__ = ["Layout", "axes", "axis_metadata", "layout", "resolve", "load"]
 
 
 class Layout(NamedTuple):
@@ -107,11 +108,18 @@ def resolve(path: str | os.PathLike[str], axis: str | None, lay: Layout | None =
     return axis, lay.multi
 
 
-def load(path: str | Path, axis: str | None = None) -> tuple[TickTable, list[str]]:
+def axis_metadata(metadata: dict[str, dict[str, str]], name: str) -> dict[str, str]:
+    """The ``bowdend`` metadata of one axis: the log's, merged with the axis's own record."""
+    return {**metadata.get(METADATA_NAME, {}), **metadata.get(AXIS_METADATA_PREFIX + name, {})}
+
+
+def load(path: str | Path, axis: str | None = None, batches: Batches | None = None,
+         batch_ticks: int = 1 << 18) -> tuple[TickTable, list[str]]:
     """Read the ticks of one axis of a log (``axis`` None: the first); its ``bowdend`` metadata is
     the log's merged with that axis's ``bowdend/axis/<name>`` record. Reader warnings (truncation,
     damage) are returned, not raised. A missing file, a file that is not a bowdend MCAP log or an
-    axis it does not have is a UsageError."""
+    axis it does not have is a UsageError. ``batches``: the ticks go there as they are read and the
+    table has none (:func:`~bowdend.log.reader.read_ticks`)."""
     p = Path(path)
     if not p.is_file():
         raise UsageError(f"{p}: no such file")
@@ -120,7 +128,7 @@ def load(path: str | Path, axis: str | None = None) -> tuple[TickTable, list[str
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            table = read_ticks(p, validate_crc=True, topic=topic)
+            table = read_ticks(p, validate_crc=True, topic=topic, batches=batches, batch_ticks=batch_ticks)
         except (ValueError, OSError) as exc:
             reason = str(exc).removeprefix(f"{p}: ")
             raise UsageError(f"{p}: not a bowdend log ({reason})") from None
@@ -128,9 +136,8 @@ def load(path: str | Path, axis: str | None = None) -> tuple[TickTable, list[str
         found = ", ".join(f"{t} ({s or 'no schema'})" for t, s in sorted(table.topics.items())) or "none"
         raise UsageError(f"{p}: not a bowdend log: no {topic} channel of schema {SCHEMA_NAME} and no "
                          f"'{METADATA_NAME}' metadata (its channels: {found})")
-    per_axis = table.metadata.get(AXIS_METADATA_PREFIX + name)
-    if per_axis is not None:
-        table.metadata[METADATA_NAME] = {**table.metadata.get(METADATA_NAME, {}), **per_axis}
+    if AXIS_METADATA_PREFIX + name in table.metadata:
+        table.metadata[METADATA_NAME] = axis_metadata(table.metadata, name)
     table.axis = name
     # Truncation and damage warnings first: they say how much of the log was recovered.
     first = (TruncatedLogWarning, DamagedLogWarning)

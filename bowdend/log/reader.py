@@ -59,16 +59,23 @@ from bowdend.log.mcaprecords import (
     _footer_ok,
 )
 from bowdend.log.tickdecode import _State
-from bowdend.log.ticktable import DamagedLogWarning, TickTable, TruncatedLogWarning
+from bowdend.log.ticktable import Batches, DamagedLogWarning, TickTable, TruncatedLogWarning
 
 __all__ = ["Damage", "DamagedLogWarning", "TickTable", "TruncatedLogWarning", "read_ticks"]
 
 
 def read_ticks(
     path: str | os.PathLike[str], *, validate_crc: bool = False, threads: int | None = None,
-    topic: str = schema.TOPIC,
+    topic: str = schema.TOPIC, batches: Batches | None = None, batch_ticks: int = 1 << 18,
 ) -> TickTable:
     """Read every tick of a bowdend MCAP log into numpy columns.
+
+    ``batches``: the ticks are handed to ``batches(columns, log_time, metadata)`` as they are read, in file
+    order, about ``batch_ticks`` at a time (each batch its own arrays, the consumer's to keep), and
+    the table returned holds the log's facts (``len``, metadata, damage, truncation) and no
+    columns: a consumer that writes the ticks elsewhere (the Parquet export) overlaps its work with
+    the reading and needs one batch of memory. Damage rows count from the start of the log. The
+    log's metadata records are all read before the first batch.
 
     ``topic``: the tick channel to read (a log of several axes has ``/bowdend/<axis>/tick``,
     ``schema.axis_topic``); only a channel of the tick schema on it counts (``has_tick_channel``).
@@ -85,7 +92,7 @@ def read_ticks(
         size = os.fstat(f.fileno()).st_size
         buf: Any = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
     try:
-        return _read(buf, size, path, validate_crc, threads, topic)
+        return _read(buf, size, path, validate_crc, threads, topic, batches, batch_ticks)
     finally:
         if isinstance(buf, mmap.mmap):
             try:
@@ -208,8 +215,9 @@ def _process(mv: memoryview, tasks: list[tuple[int, int, int]], st: _State, vali
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int, topic: str) -> TickTable:
-    st = _State(path, size, topic)
+def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int, topic: str,
+          batches: Batches | None = None, batch_ticks: int = 1 << 18) -> TickTable:
+    st = _State(path, size, topic, batches, batch_ticks)
     truncated = False
     reason = ""
     data_crc: bool | None = None
@@ -231,6 +239,11 @@ def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int, topi
         tasks, truncated, reason, data_end_pos = _scan(buf, size, st)
         if summary is not None:
             _missing_chunks(buf, size, tasks, summary, st)
+        # The data section's CRC on its own thread (zlib releases the GIL) while the chunks are read.
+        crc_check, crc = None, None
+        if validate_crc and st.data_end_at is not None and data_end_pos is not None:
+            crc_check = ThreadPoolExecutor(1, thread_name_prefix="mcap-crc")
+            crc = crc_check.submit(integrity.data_crc_ok, buf, st.data_end_at, data_end_pos)
         mv = memoryview(buf)
         try:
             _process(mv, tasks, st, validate_crc, threads)
@@ -239,10 +252,12 @@ def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int, topi
                 mv.release()
             except BufferError:  # pragma: no cover - a view escaped; the GC frees it
                 pass
+            if crc_check is not None:
+                crc_check.shutdown(wait=True)
         if data_end_pos is not None:
             ok, count = _footer_ok(buf, size, data_end_pos)
-            if validate_crc and st.data_end_at is not None:
-                data_crc = integrity.data_crc_ok(buf, st.data_end_at, data_end_pos)
+            if crc is not None:
+                data_crc = crc.result()
                 if data_crc is False:
                     warnings.warn(f"{path}: the data section does not match the CRC in its DataEnd record",
                                   DamagedLogWarning, stacklevel=3)
@@ -255,8 +270,9 @@ def _read(buf: Any, size: int, path: str, validate_crc: bool, threads: int, topi
                     stacklevel=3,
                 )
 
+    st.cols.hand_over()
     columns, log_time = st.cols.finish()
-    n = st.cols.n
+    n = st.cols.total
     if st.skipped_ticks:
         warnings.warn(
             f"{path}: skipped {st.skipped_ticks} tick messages with an unexpected payload",

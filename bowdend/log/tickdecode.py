@@ -33,11 +33,12 @@ from bowdend.log.mcaprecords import (
     _string,
     _string_map,
 )
-from bowdend.log.ticktable import DamagedLogWarning, _Columns
+from bowdend.log.ticktable import Batches, DamagedLogWarning, _Batches, _Columns
 
 
 class _State:
-    def __init__(self, path: str, size: int, topic: str = schema.TOPIC) -> None:
+    def __init__(self, path: str, size: int, topic: str = schema.TOPIC, batches: Batches | None = None,
+                 batch: int = 1 << 18) -> None:
         self.path = path
         self.size = size
         self.topic = topic    # the one tick channel read (a log of several axes has one per axis)
@@ -46,7 +47,9 @@ class _State:
         self.tick_channel: int | None = None  # the one channel, if exactly one
         self.other_channels: set[int] = set()
         self.metadata: dict[str, dict[str, str]] = {}
-        self.cols = _Columns()
+        self.cols: _Columns | _Batches = (
+            _Columns() if batches is None
+            else _Batches(lambda c, t: batches(c, t, self.metadata), batch))
         self.messages = 0  # all Message records seen (any channel)
         self.skipped_ticks = 0  # tick-channel messages with unexpected payloads
         self.complete_chunks = 0
@@ -67,7 +70,7 @@ class _State:
         counts = self.index_counts.get(pos)
         ticks = (None if counts is None or not self.tick_channels
                  else sum(n for c, n in counts.items() if c in self.tick_channels))
-        self.damaged.append(Damage(pos, str(e), self.cols.n, ticks, *(t if t else (None, None))))
+        self.damaged.append(Damage(pos, str(e), self.cols.total, ticks, *(t if t else (None, None))))
         warnings.warn(
             f"{self.path}: skipped damaged record at offset {pos}: {e}",
             DamagedLogWarning,
@@ -75,7 +78,7 @@ class _State:
         )
 
     def estimate(self) -> int:
-        n = self.cols.n
+        n = self.cols.total
         if n == 0 or self.pos <= 0:
             return 0
         return int(n * (self.size / self.pos) * 1.02) + 1024

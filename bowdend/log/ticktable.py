@@ -3,7 +3,7 @@ growable column store the reader fills while it walks the file."""
 
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -101,6 +101,13 @@ class TickTable:
         )
 
 
+#: ``batches(columns, log_time, metadata)``: the reader hands a consumer ticks as it reads them
+#: (with the log's metadata records, all read by then).
+Batches = Callable[[dict[str, np.ndarray], np.ndarray, dict[str, dict[str, str]]], None]
+#: What the column store calls: a batch's columns and log times.
+_Hand = Callable[[dict[str, np.ndarray], np.ndarray], None]
+
+
 class _Columns:
     """Growable column store; capacity grows from an estimate of the final count."""
 
@@ -110,6 +117,10 @@ class _Columns:
         self.n = 0
         self.cap = 0
         self.cols: dict[str, np.ndarray] = {}
+
+    @property
+    def total(self) -> int:
+        return self.n
 
     def reserve(self, need: int, estimate: int) -> None:
         if need <= self.cap:
@@ -135,6 +146,9 @@ class _Columns:
             cols[name][a:b] = arr[name]
         self.n = b
 
+    def hand_over(self) -> None:
+        """Nothing: this store keeps every row (see :class:`_Batches`)."""
+
     def finish(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
         if not self.cols:
             self.reserve(1, 1)
@@ -145,3 +159,38 @@ class _Columns:
             out[name] = c[:n].copy() if len(c) - n > max(n // 16, 1 << 16) else c[:n]
         log_time = out.pop("_log_time")
         return out, log_time
+
+
+class _Batches(_Columns):
+    """The store of a reader that hands its ticks over (``batches``): every ``batch`` rows (or a
+    chunk more) go to the consumer in file order and the store starts again empty, so a consumer
+    (the Parquet export) works on one part of a log while the next is read and a log of any
+    length costs a batch of memory. ``n``: rows held; ``total``: every row appended."""
+
+    def __init__(self, hand: _Hand, batch: int) -> None:
+        super().__init__()
+        self.handed = 0
+        self.hand, self.batch = hand, max(1, batch)
+
+    @property
+    def total(self) -> int:
+        return self.handed + self.n
+
+    def reserve(self, need: int, estimate: int) -> None:
+        # A batch and a chunk's slack: no growth copy, and none to trim it.
+        super().reserve(need, self.batch + (1 << 16))
+
+    def append(self, arr: np.ndarray, log_time: np.ndarray, estimate: int) -> None:
+        super().append(arr, log_time, estimate)
+        if self.n >= self.batch:
+            self.hand_over()
+
+    def hand_over(self) -> None:
+        """Give the rows held to the consumer (none: nothing); the next rows go to new arrays,
+        since the consumer keeps these."""
+        if not self.n:
+            return
+        columns, log_time = self.finish()
+        self.handed += self.n
+        self.n, self.cap, self.cols = 0, 0, {}
+        self.hand(columns, log_time)

@@ -8,10 +8,11 @@ synthetic 1 kHz run (bowdend_bench_parquet_<ticks>.mcap), and a folder of --logs
 --ticks/--logs ticks each (bowdend_bench_parquet_<logs>x<ticks>/). Medians of --runs runs, after one warm-up each (pyarrow's
 first call costs ~0.5 s once per process; the CLI row, one fresh process, includes it):
 
-- MCAP reader: ``bowdend.log.reader.read_ticks`` (the baseline), and ``bowdend.log.load.load``,
-  which replay and the export read a log with (every chunk's CRC checked);
-- export: ``bowdend replay LOG --parquet`` / ``DIR --parquet`` as the command runs it (read the
-  MCAP, build the Arrow table, write zstd Parquet), ticks/s and the ratio to the reader's (each
+- MCAP reader: ``bowdend.log.reader.read_ticks`` (the baseline: bowdend's numpy reader, no CRC
+  checks), ``bowdend.log.load.load``, which replay and the export read a log with (every chunk's
+  CRC checked), and the ``mcap`` package's own reader on one of the folder's logs;
+- export: ``bowdend replay LOG --parquet`` / ``DIR --parquet`` as the command runs it (the
+  reader hands over batches that a writer thread turns into zstd row groups while it reads on), ticks/s and the ratio to the reader's (each
   measurement runs back to back with the reader's, and the ratio is the median of the per-run
   ratios, so a load that comes and goes on a shared machine hits both);
 - read back: the whole file with pyarrow and pandas, and the DuckDB SQL of docs/parquet.md
@@ -115,6 +116,14 @@ def mcap_rmse(files: list[Path]) -> list[tuple[str, int, float]]:
     return rows
 
 
+def mcap_library(path: Path) -> int:
+    """The tick messages through the ``mcap`` package's reader, undecoded: what a script without
+    bowdend starts from (decoding the CDR with mcap_ros2 halves its rate again)."""
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages(topics=["/bowdend/tick"]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ticks", type=int, default=3_600_000, help="ticks in the one log, and in the folder in all")
@@ -148,6 +157,10 @@ def main() -> None:
     compare("MCAP reader, one log", "  load() (CRCs checked: replay, export)", n, read_one, lambda: load(log))
     compare(f"MCAP reader, {len(files)} logs", "  export them (DIR --parquet D)", n_dir, read_dir,
             lambda: parquet.export_dir(folder, ds))
+    first = files[0]
+    k_first = len(read_ticks(first))
+    compare(f"MCAP reader, one log of {len(files)}", "  the mcap library's reader (iter_messages, no decoding)",
+            k_first, lambda: read_ticks(first), lambda: mcap_library(first))
     compare("MCAP reader, one log", "  pyarrow read_table of its Parquet", n, read_one, lambda: pq.read_table(one))
     compare("MCAP reader, one log", "  pandas read_parquet of its Parquet", n, read_one, lambda: pd.read_parquet(one))
     compare(f"MCAP reader, {len(files)} logs", "  pandas read_parquet of the dataset", n_dir, read_dir,

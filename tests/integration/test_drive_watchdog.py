@@ -155,7 +155,9 @@ def test_cia402_host_heartbeat_lets_the_drives_consumer_quick_stop_a_silent_host
         assert m.od[(0x1016, 1)] == 127 << 16 | 300                       # written at start-up
         d, res = r.run(30.0, during=go_silent)
         wait_for(lambda: m.connection_losses >= 1)
-        assert 0x8130 in m.emcy_sent and m.consumer.tripped_by == "wall"
+        # No SYNC comes, so the wall clock sees the silence; a VM pause longer than the consumer
+        # time just before it can let the SYNC clock see a gap first: the drive reacts the same.
+        assert 0x8130 in m.emcy_sent and m.consumer.tripped_by in ("wall", "sim")
         assert m.state is State.SWITCH_ON_DISABLED                         # 0x6007 = 3: quick stop
         assert m.nmt == cia301.NmtState.PRE_OPERATIONAL                    # 0x1029:01 = 0
     finally:

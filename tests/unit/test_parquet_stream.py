@@ -1,0 +1,135 @@
+"""The reader handing a log over in batches (``read_ticks(batches=...)``), and the Parquet export
+that writes one row group per batch while the next is read: the same ticks bit for bit as the
+whole-table reader, in order, in batches of the size asked; the log's metadata complete at the
+first batch; damage rows counted from the start of the log; an older log without ``period_s``
+gets the whole log's period in every row group; a failed write leaves no file."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bowdend.analysis import parquet
+from bowdend.errors import UsageError
+from bowdend.log.load import load
+from bowdend.log.reader import DamagedLogWarning, read_ticks
+from bowdend.log.schema import FIELD_NAMES
+from bowdend.log.writer import write_log
+
+from tests.unit.test_parquet import _chunks, one_axis, same, two_axis
+from tests.unit.test_replay import synthetic_run
+
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+
+
+def batches_of(path: Path, size: int, **kw):
+    got: list[tuple[dict, np.ndarray, dict]] = []
+    table = read_ticks(path, batches=lambda c, t, m: got.append((c, t, json.loads(json.dumps(m)))), batch_ticks=size,
+                       **kw)
+    return table, got
+
+
+@pytest.mark.parametrize("size", [1, 97, 1000, 10_000])
+def test_batches_are_the_whole_table_in_order(tmp_path, size):
+    log = one_axis(tmp_path / "a.mcap", ticks=1500)
+    whole = read_ticks(log)
+    table, got = batches_of(log, size)
+    assert len(table) == len(whole) == 1508 and all(len(table[n]) == 0 for n in FIELD_NAMES)
+    for name in FIELD_NAMES:
+        assert same(np.concatenate([c[name] for c, _, _ in got]), whole[name]), name
+    assert same(np.concatenate([t for _, t, _ in got]), whole.log_time)
+    chunk = max(len(c["tick"]) for c, _, _ in got[:-1]) if len(got) > 1 else 0
+    per_chunk = 4096 // 160 + 1                      # the test log's chunks: 4 KiB of 160-byte records
+    assert all(size <= len(c["tick"]) < size + per_chunk for c, _, _ in got[:-1]) and chunk < size + per_chunk
+    assert 1508 // (size + per_chunk) <= len(got) <= 1508 // size + 1 and 0 < len(got[-1][0]["tick"])
+    assert all(m == whole.metadata for _, _, m in got)           # every metadata record, from the first batch on
+    assert table.metadata == whole.metadata and table.truncated is False
+
+
+def test_damage_rows_count_from_the_start_of_the_log(tmp_path):
+    log = one_axis(tmp_path / "bad.mcap", ticks=1500)
+    data = bytearray(log.read_bytes())
+    start, end = _chunks(bytes(data))[len(_chunks(bytes(data))) // 2]
+    data[(start + end) // 2:(start + end) // 2 + 16] = bytes(16)
+    log.write_bytes(bytes(data))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DamagedLogWarning)
+        whole = read_ticks(log, validate_crc=True)
+        table, got = batches_of(log, 100, validate_crc=True)
+    assert whole.damaged_chunks == table.damaged_chunks == 1
+    assert [d.row for d in table.damage] == [d.row for d in whole.damage] and whole.damage[0].row > 100
+    assert same(np.concatenate([c["tick"] for c, _, _ in got]), whole["tick"])
+
+
+def test_export_writes_a_row_group_per_batch_the_same_ticks(tmp_path, monkeypatch):
+    monkeypatch.setattr(parquet, "ROW_GROUP", 256)
+    log = one_axis(tmp_path / "run.mcap", ticks=1500)
+    out = tmp_path / "run.parquet"
+    w = parquet.export_log(log, out)
+    table, _ = load(log)
+    f = pq.ParquetFile(out)
+    assert w.ticks == len(table) == f.metadata.num_rows and f.metadata.num_row_groups >= 5
+    got = f.read()
+    for name in FIELD_NAMES:
+        assert same(got.column(name).to_numpy(), table[name]), name
+    assert set(got.column("period_s").to_pylist()) == {float(table.metadata["bowdend"]["period_s"])}
+    assert json.loads(got.schema.metadata[b"bowdend.metadata"]) == table.metadata
+
+
+def test_two_axes_stream_one_after_the_other(tmp_path, monkeypatch):
+    monkeypatch.setattr(parquet, "ROW_GROUP", 64)
+    log = two_axis(tmp_path / "two.mcap")
+    got = pq.read_table(parquet.export_log(log, tmp_path / "two.parquet").path)
+    axes = got.column("axis").to_pylist()
+    assert axes == ["hip"] * (len(axes) // 2) + ["knee"] * (len(axes) // 2)
+    for name in ("hip", "knee"):
+        table, _ = load(log, axis=name)
+        rows = got.filter(pa.compute.equal(got.column("axis"), name))
+        assert same(rows.column("tick").to_numpy(), table["tick"])
+        assert same(rows.column("error").to_numpy(), table["error"])
+
+
+def test_an_older_log_without_period_s_gets_the_whole_logs_period(tmp_path, monkeypatch):
+    monkeypatch.setattr(parquet, "ROW_GROUP", 128)
+    recs, meta = synthetic_run("adaptive", ticks=900)
+    meta = {k: v for k, v in meta.items() if k != "period_s"}
+    log = tmp_path / "old.mcap"
+    write_log(log, recs, metadata=meta, chunk_size=4096)
+    table, _ = load(log)
+    t, k = table["t_ns"].astype(np.int64), table["tick"].astype(np.int64)
+    want = float(t[-1] - t[0]) / float(k[-1] - k[0]) / 1e9
+    f = pq.ParquetFile(parquet.export_log(log, tmp_path / "old.parquet").path)
+    assert f.metadata.num_row_groups >= 5
+    periods = set(f.read().column("period_s").to_pylist())
+    assert len(periods) == 1 and periods.pop() == pytest.approx(want, rel=1e-12)
+
+
+def test_a_write_that_fails_leaves_no_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(parquet, "ROW_GROUP", 128)
+    log = one_axis(tmp_path / "run.mcap", ticks=1500)
+    out = tmp_path / "out" / "run.parquet"
+    calls = []
+    real = pq.ParquetWriter
+
+    class Failing:
+        def __init__(self, *a, **k):
+            self.inner = real(*a, **k)
+
+        def write_table(self, table):
+            calls.append(len(table))
+            if len(calls) == 3:
+                raise OSError(28, "No space left on device")
+            self.inner.write_table(table)
+
+        def close(self):
+            self.inner.close()
+
+    monkeypatch.setattr(pq, "ParquetWriter", Failing)
+    with pytest.raises(UsageError, match="cannot write: No space left on device"):
+        parquet.export_log(log, out)
+    assert len(calls) >= 3 and not any(out.parent.iterdir())
