@@ -116,6 +116,7 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     from bowdend.runtime import bustopo
     specs = bustopo.check(cfg)      # what `run` refuses before any CAN traffic, refused here too
     lines = [_axis_line(ax.cfg) for ax in cfg.axes]
+    _shadowed_plugins()
     if not cfg.multi:
         print(f"{cfg.source}: ok ({lines[0]})")
         return EXIT_OK
@@ -124,6 +125,15 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     for ax, line in zip(cfg.axes, lines):
         print(f"  {ax.name}: {line}")
     return EXIT_OK
+
+
+def _shadowed_plugins() -> None:
+    """A plugin that took a built-in protocol's name is ignored (built-in names win); say so
+    where the operator checks a config, not on every run (the scan reads every package's metadata)."""
+    from bowdend.drivers import registry
+    for table in registry.TABLES:
+        for what in registry.shadowed(table):
+            print(f"warning: {what} has the name of a built-in protocol and is ignored", file=sys.stderr)
 
 
 def _axis_line(cfg: Config) -> str:

@@ -119,6 +119,16 @@ def test_a_plugin_cannot_shadow_a_built_in_name(install):
     assert registry.load(registry.MOTORS, "odrive") is OdriveDrive
     assert type(build.motor(make_cfg())) is OdriveDrive
     assert "odrive" not in registry.plugins(registry.MOTORS)
+    code, out, err = main("check-config")        # where the operator looks, it is said
+    assert code == 0 and "ok" in out
+    assert err == ("warning: plugin 'odrive' (evil-odrive 1.0, bowdend.motors = no_such_module:Nothing) has the "
+                   "name of a built-in protocol and is ignored\n")
+
+
+def test_check_config_is_quiet_without_a_shadowing_plugin(install):
+    install("fine-drive", {"bowdend.motors": {"labmotor": "bowdend.drivers.mit:MitDrive"}})
+    code, out, err = main("check-config")
+    assert code == 0 and "ok" in out and "warning" not in err
 
 
 def test_a_broken_plugin_is_an_error_only_when_selected(install):
