@@ -21,8 +21,9 @@ import sys
 # source checkout (the README's `bowdend run` in the clone), the child then imported the
 # checkout's bowdend/ (which has no bowdend.drivers: that is drivers/, mapped at install)
 # instead of the installed package the daemon runs. The child drops that entry and imports
-# what its parent imports.
-_RUN = ("import runpy, sys; del sys.path[0]; "
+# what its parent imports. Under journald its stderr (the daemon's) gets the priority prefixes
+# the daemon's has, so a helper's traceback is filed as an error (bowdend.events).
+_RUN = ("import runpy, sys; del sys.path[0]; from bowdend.events import journal_stderr; journal_stderr(); "
         "runpy.run_module(sys.argv.pop(1), run_name='__main__', alter_sys=True)")
 
 

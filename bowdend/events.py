@@ -107,13 +107,21 @@ def _prefixer(renderer):
     return render
 
 
-def configure(json: bool | None = None, level: int = logging.INFO, journal: bool | None = None) -> None:
-    """``journal`` None: detected (journal_stream); under journald stderr becomes a
-    PriorityStream too, so what is printed outside the events carries a priority."""
+def journal_stderr(journal: bool | None = None) -> bool:
+    """Under journald (``journal`` None: detected), stderr becomes a PriorityStream, so what is
+    printed outside the events (a warning, a traceback) carries a priority. The daemon's helper
+    processes call it first thing: they share its stderr. Returns whether it is the journal."""
     if journal is None:
         journal = journal_stream()
     if journal and not isinstance(sys.stderr, PriorityStream):
         sys.stderr = PriorityStream(sys.stderr)
+    return journal
+
+
+def configure(json: bool | None = None, level: int = logging.INFO, journal: bool | None = None) -> None:
+    """``journal`` None: detected (journal_stream); under journald stderr becomes a
+    PriorityStream too (journal_stderr)."""
+    journal = journal_stderr(journal)
     if json is None:
         json = journal or not sys.stderr.isatty()
     renderer = structlog.processors.JSONRenderer() if json else structlog.dev.ConsoleRenderer(colors=False)

@@ -162,3 +162,27 @@ def test_the_daemon_fault_goes_to_priority_err_end_to_end(tmp_path):
     assert "fault" in shown and all(json.loads(msg)["level"] in ("error", "critical")
                                     for msg in journalctl_p(lines, ERR))
     assert any(prio == INFO for prio, _ in msgs)          # routine events stay out of -p err
+
+
+def test_a_helper_process_shares_the_priorities(tmp_path):
+    """The daemon's helpers (log writer, live server) start through bowdend.child and write to the
+    daemon's stderr: under journald their warnings and tracebacks carry priorities too, and
+    with stderr elsewhere (JOURNAL_STREAM inherited, not matching) nothing is prefixed."""
+    from bowdend import child
+    (tmp_path / "noisy_helper.py").write_text(
+        "import sys\nprint('warning: pipe slow', file=sys.stderr)\nraise RuntimeError('boom')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(REPO)])}
+    for journal in (True, False):
+        err = tmp_path / f"stderr-{journal}"
+        with open(err, "w") as f:
+            st = os.fstat(f.fileno())
+            env["JOURNAL_STREAM"] = f"{st.st_dev}:{st.st_ino + (0 if journal else 1)}"
+            p = subprocess.run([sys.executable, "-c", child._RUN, "noisy_helper"], stderr=f, env=env,
+                               stdin=subprocess.DEVNULL, timeout=60)
+        lines = err.read_text().splitlines()
+        assert p.returncode == 1 and lines[0].endswith("warning: pipe slow") and "RuntimeError: boom" in lines[-1]
+        if journal:
+            assert journald_parse(lines[0])[0] == WARNING
+            assert all(journald_parse(ln)[0] == ERR for ln in lines[1:]), lines     # the traceback: -p err
+        else:
+            assert not any(ln.startswith("<") for ln in lines), lines
