@@ -62,7 +62,11 @@ class Prepared(NamedTuple):
 
 
 class Axis:
-    def __init__(self, cfg: Config, name: str, clock: TickClock, period_ns: int) -> None:
+    def __init__(self, cfg: Config, name: str, clock: TickClock, period_ns: int,
+                 adapters: dict[str, Any] | None = None) -> None:
+        """``adapters``: the axis's ``motor``, ``joint`` and ``tension`` adapters the start-up checks
+        built (bustopo.plan), used as they are; any missing is built here."""
+        made = adapters or {}
         self.name = name
         self.cfg = cfg
         # a file reference is read (and checked) now: a bad file is exit 2 before any command
@@ -74,9 +78,10 @@ class Axis:
         self.lag_estimated = self.controller.lag is not None
         self.logs_preview = bool(getattr(self.params, "paired", False)) or self.lag_estimated   # /bowdend/preview
         self.initial_est = tuple(Backlash.from_theta(build.controller_params(cfg).initial))
-        self.motor = build.motor(cfg)
-        self.encoder = build.encoder(cfg)
-        self.tension = build.tension(cfg)           # optional cable-tension sensor, on the motor's bus
+        self.motor = made["motor"] if "motor" in made else build.motor(cfg)
+        self.encoder = made["joint"] if "joint" in made else build.encoder(cfg)
+        # optional cable-tension sensor, on the motor's bus
+        self.tension = made["tension"] if "tension" in made else build.tension(cfg)
         self.tension_used = bool(cfg.controller.tension_gain)   # in the feedforward: stale/fault matter
         rate, sc = cfg.loop.rate_hz, cfg.safety
         # Every position command goes out through the guard; every sample comes in through a gate.

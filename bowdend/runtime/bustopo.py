@@ -69,6 +69,16 @@ def plan(cfg: Config) -> list[BusSpec]:
     return [s for s in specs.values() if s.devices]
 
 
+def adapters(specs: list[BusSpec]) -> dict[str, dict[str, Any]]:
+    """Axis name -> role (``motor``, ``joint``, ``tension``) -> the adapter the plan built: the
+    loop takes these, so each is built (and an ODrive ``flat_endpoints`` file read) once."""
+    out: dict[str, dict[str, Any]] = {}
+    for s in specs:
+        for axis, role, adapter in s.devices:
+            out.setdefault(axis, {})[role] = adapter
+    return out
+
+
 def _adapter(make: Any, cfg: Config, key: str) -> Any:
     """An axis's adapter, as the loop will build it; what its constructor refuses (a setting
     that contradicts another) is the operator's to fix: exit 2 naming the section."""

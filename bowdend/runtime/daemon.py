@@ -15,6 +15,7 @@ import threading
 import time
 from enum import IntEnum
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -59,7 +60,7 @@ class Daemon:
     def __init__(self, cfg: Config, bus: can.BusABC, *, joint_bus: can.BusABC | None = None,
                  buses: dict[str, can.BusABC] | None = None, duration: float | None = None,
                  log_path: str | Path | None = None, retention_glob: str | None = None, realtime: bool = True,
-                 sinks: list | None = None, after_tick=None,
+                 sinks: list | None = None, after_tick=None, adapters: dict[str, dict[str, Any]] | None = None,
                  clock=time.monotonic_ns, sleep=time.sleep) -> None:
         self.cfg = cfg
         self.bus = bus
@@ -68,7 +69,8 @@ class Daemon:
         self.log = events.get()
         self.period_ns = round(1e9 / cfg.loop.rate_hz)
         self._now = TickClock()
-        self.axes = [Axis(a.cfg, a.name, self._now, self.period_ns) for a in cfg.axes]
+        # ``adapters``: axis name -> the adapters the start-up checks built (runner.run), not built twice
+        self.axes = [Axis(a.cfg, a.name, self._now, self.period_ns, (adapters or {}).get(a.name)) for a in cfg.axes]
         self.axis = self.axes[0]        # the first cable (the only one of a one-axis config)
         # setpoints from other programs and changes at run time (bowdend set)
         self.inputs = Inputs(cfg, self.axes, sinks or [], self.log)

@@ -66,7 +66,8 @@ def run(cfg: Config, *, duration: float | None = None, log_path: str | Path | No
                 rig.start()
         inline = rig is not None and cfg.sim.schedule == "inline"
         daemon = Daemon(cfg, opened[0], buses=buses, duration=duration, log_path=log_path,
-                        retention_glob=retention_glob, sinks=sinks, after_tick=rig.poll if inline else None)
+                        retention_glob=retention_glob, sinks=sinks, after_tick=rig.poll if inline else None,
+                        adapters=bustopo.adapters(specs))
         if attach is not None:
             attach(daemon)
         return daemon.run()

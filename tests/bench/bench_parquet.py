@@ -159,7 +159,7 @@ def main() -> None:
             lambda: parquet.export_dir(folder, ds))
     first = files[0]
     k_first = len(read_ticks(first))
-    compare(f"MCAP reader, one log of {len(files)}", "  the mcap library's reader (iter_messages, no decoding)",
+    compare(f"MCAP reader, one log of {len(files)}", "  the mcap package's reader (undecoded)",
             k_first, lambda: read_ticks(first), lambda: mcap_library(first))
     compare("MCAP reader, one log", "  pyarrow read_table of its Parquet", n, read_one, lambda: pq.read_table(one))
     compare("MCAP reader, one log", "  pandas read_parquet of its Parquet", n, read_one, lambda: pd.read_parquet(one))
@@ -183,9 +183,9 @@ def main() -> None:
           f"median of {args.runs}, {os.cpu_count()} CPUs, load average {loadavg:.2f} (the machine may be shared)")
     print("(each indented row ran back to back with the row above it; 'rate vs above' = the median per-run ratio\n"
           " of their times: >1 is faster than the MCAP reader)")
-    print(f"{'':<44}{'ticks':>12}{'seconds':>10}{'ticks/s':>14}{'rate vs above':>15}")
+    print(f"{'':<56}{'ticks':>12}{'seconds':>10}{'ticks/s':>14}{'rate vs above':>15}")
     for what, k, sec, ratio in rows:
-        print(f"{what:<44}{k:>12,}{sec:>10.3f}{k / sec:>14,.0f}{'' if ratio is None else f'{ratio:.2f}x':>15}")
+        print(f"{what:<56}{k:>12,}{sec:>10.3f}{k / sec:>14,.0f}{'' if ratio is None else f'{ratio:.2f}x':>15}")
     print(f"\nbytes/tick: MCAP {size(log) / n:.1f}, Parquet file {size(one) / n:.1f}, "
           f"folder MCAP {sum(size(f) for f in files) / n_dir:.1f} -> dataset {size(ds) / n_dir:.1f}")
     print(f"DuckDB per-run RMSE == MCAP reader + numpy (rel 1e-12): {'yes' if agree else 'NO'}; "

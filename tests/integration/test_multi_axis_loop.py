@@ -169,3 +169,24 @@ def test_sigterm_mid_run_stops_every_axis_and_keeps_both_logs(tmp_path):
     assert load.axes(path) == ["a0", "a1"]
     n = [len(load.load(path, axis=a)[0]) for a in ("a0", "a1")]
     assert n[0] == n[1] == r["ticks"]        # every tick of both axes, up to the stop
+
+
+def test_each_adapter_is_built_once_and_is_the_one_the_checks_saw(monkeypatch):
+    """bustopo's start-up checks build every axis's adapters; the loop runs those same objects
+    (an ODrive flat_endpoints file is read once, a plugin's constructor runs once)."""
+    from bowdend.runtime import build
+    made: dict[str, list] = {"motor": [], "encoder": []}
+    for kind in made:
+        real = getattr(build, kind)
+
+        def counted(cfg, _real=real, _kind=kind):
+            obj = _real(cfg)
+            made[_kind].append(obj)
+            return obj
+        monkeypatch.setattr(build, kind, counted)
+    seen: list = []
+    cfg = config.parse(axes_yaml(2, 2), "<test>")
+    runner.run(cfg, duration=0.5, attach=seen.append)      # a real-time run: how it ends is not the point
+    assert len(made["motor"]) == len(made["encoder"]) == 2
+    d = seen[0]
+    assert [ax.motor for ax in d.axes] == made["motor"] and [ax.encoder for ax in d.axes] == made["encoder"]
