@@ -52,7 +52,7 @@ META_KEY = "bowdend.metadata"
 SOURCE_KEY = "bowdend.source"
 COMPRESSION = "zstd"
 #: Ticks per row group: a batch the writer thread writes while the reader reads the next one.
-ROW_GROUP = 1 << 18
+ROW_GROUP = 1 << 17
 #: Options that analyse or plot: --parquet exports and does nothing else.
 _NOT_WITH = (("compare", "--compare"), ("plot", "--plot"), ("csv", "--csv"), ("verify", "--verify"),
              ("set", "--set"), ("plant", "--plant"), ("json", "--json"), ("window", "--window"),
