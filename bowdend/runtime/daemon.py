@@ -37,7 +37,7 @@ from bowdend.runtime.snapshot import STEP_RING
 from bowdend.runtime.inputs import Inputs
 from bowdend.runtime.refsource import STREAM_START
 from bowdend.runtime.result import RunResult, expand_log_path, log_metadata  # noqa: F401 - re-exported
-from bowdend.runtime.result import log_metadata_axes
+from bowdend.runtime.result import log_metadata_axes, plugin_metadata
 from bowdend.runtime.timing import Ticker, Wake, setup_realtime, teardown_realtime
 
 NAN = math.nan
@@ -434,6 +434,7 @@ class Daemon:
         if self.log_path is not None:
             main, per_axis = log_metadata_axes(self.cfg, [(ax.name, ax.controller) for ax in self.axes],
                                                self.cfg.multi)
+            main.update(plugin_metadata(self.cfg))
             channels = [schema.AxisChannels(ax.name, tension=ax.tension is not None,
                                             setpoints=True,    # a change may make it a stream
                                             preview=ax.logs_preview) for ax in self.axes]

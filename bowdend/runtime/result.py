@@ -125,6 +125,23 @@ def log_metadata_axes(cfg: Config, axes: Sequence[tuple[str, Any]], multi: bool
     return main, per_axis
 
 
+def plugin_metadata(cfg: Config) -> dict[str, str]:
+    """``plugins``: which installed package and version provided each protocol the run used
+    that bowdend does not ship (JSON ``{"<axis>.<role>": "plugin 'x' (dist version, group =
+    module:Class)"}``), so a log says which driver code ran; nothing for built-in protocols."""
+    from bowdend.drivers import registry
+    found: dict[str, str] = {}
+    for ax in cfg.axes:
+        c = ax.cfg
+        roles = [("motor", registry.MOTORS, c.motor.protocol), ("joint", registry.ENCODERS, c.joint.protocol)]
+        if c.tension.protocol is not None:
+            roles.append(("tension", registry.SENSORS, c.tension.protocol))
+        for role, table, name in roles:
+            if name not in table:
+                found[f"{ax.name}.{role}"] = registry.origin(table, name)
+    return {"plugins": json.dumps(found, sort_keys=True)} if found else {}
+
+
 def controller_detail(controller: Any) -> dict[str, str]:
     """The controller's metadata keys after a run-time change (the /bowdend/event detail):
     what ``replay --verify`` switches to at that tick. An inactive feedback is spelled ""."""

@@ -94,7 +94,10 @@ def test_bowdend_run_with_the_installed_plugin_end_to_end(target, tmp_path):
     assert int(running.sum()) == s["running_ticks"] and not table.truncated
     err = table.error[running]
     assert float(abs(err[len(err) // 2:]).max()) < 5 * TRACKED
-    assert "protocol: labdrive" in metadata_of(table)["config"]
+    meta = metadata_of(table)
+    assert "protocol: labdrive" in meta["config"]
+    plugins = json.loads(meta["plugins"])        # which package and version drove it
+    assert list(plugins) == ["axis0.motor"] and plugins["axis0.motor"].startswith("plugin 'labdrive' (bowdend-labdrive ")
 
 
 # --- in this process: the plugin's classes, found through the installed metadata ------------------

@@ -221,3 +221,13 @@ def test_a_config_of_built_in_protocols_reads_no_plugin_metadata(monkeypatch):
     monkeypatch.setattr(registry.metadata, "entry_points", refuse)
     cfg = config.load(None)
     assert type(build.motor(cfg)) is OdriveDrive
+
+
+def test_the_log_names_the_plugin_that_ran_and_nothing_for_built_in_protocols(install):
+    from bowdend.runtime.result import plugin_metadata
+    assert plugin_metadata(make_cfg()) == {}          # the log of a built-in rig keeps its shape
+    install("lab-drive", {"bowdend.motors": {"labmit": "bowdend.drivers.mit:MitDrive"},
+                          "bowdend.sim_motors": {"labmit": "bowdend.drivers.sim.mit_node:SimMit"}})
+    got = plugin_metadata(make_cfg("motor.protocol=labmit"))
+    assert got == {"plugins": '{"axis0.motor": "plugin \'labmit\' (lab-drive 1.0, bowdend.motors = '
+                              'bowdend.drivers.mit:MitDrive)"}'}
