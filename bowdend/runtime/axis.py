@@ -287,9 +287,9 @@ class Axis:
         preview, switch = hz(self.ctrl)
         return (preview if self.lag_estimated else None), (switch if switch != preview else None)
 
-    def prepare(self, tick: int, rx: int, t_s: float) -> None:
+    def prepare(self, tick: int, rx: int, t_s: float) -> bool:
         """In the spin: run ``tick``'s step ahead and build its frames (unless done for the
-        same frames and setpoints already)."""
+        same frames and setpoints already). Returns whether it computed."""
         prep = self.prep
         rx += len(self.pending) << 32
         if prep is None or prep.tick != tick or prep.rx != rx:
@@ -297,6 +297,8 @@ class Axis:
             step = self.control(tick, t_s, self.encoder.samples != self._joint_seen,
                                 self.motor.samples != self._motor_seen)
             self.prep = Prepared(tick, rx, step, self.prepare_command(step.out.command))
+            return True
+        return False
 
     def track(self, tick: int, rx: int, t_s: float) -> tuple[list[can.Message], bool]:
         """The RUNNING tick: the prepared step if no frame came since, else computed now;

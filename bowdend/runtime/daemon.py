@@ -45,6 +45,10 @@ NAN = math.nan
 # the controller step is only run ahead with at least PREP_GUARD_NS left (a cold step fits).
 IDLE_GUARD_NS = 15_000
 PREP_GUARD_NS = 60_000
+# The spin widens to hold every axis's step run ahead (several cables): the longest recent
+# prepare of all axes (a peak that decays by 1/64 a tick), the guard, and this much for the
+# sleep's wake-up to come late; never beyond half the period. loop.spin_us is the least.
+WAKE_MARGIN_NS = 100_000
 MISSED_BLOCK = 100             # ticks between two samples of the missed-deadline window
 
 
@@ -78,6 +82,8 @@ class Daemon:
         self._missed_hist: collections.deque[tuple[int, int]] = collections.deque()
         self._stop_repeat = max(1, round(STOP_REPEAT_S * cfg.loop.rate_hz))
         self.ticker = Ticker(self.period_ns, round(cfg.loop.spin_us * 1e3), clock, sleep)
+        self._spin_base_ns = self.ticker.spin_ns      # loop.spin_us; _widen_spin makes room for the axes
+        self._prep_peak_ns = 0
         self.clock = clock
         self.sleep = sleep
         self.log_path = Path(log_path) if log_path else None
@@ -235,8 +241,24 @@ class Daemon:
             return
         self.inputs.take_setpoints(True, tick, spin=True)
         rx, t = self._rx_total(), self._run_time_s(tick)
+        clock = self.clock
+        start = clock()
+        last = start + remaining_ns - PREP_GUARD_NS      # an axis not started by then is computed at the deadline
+        computed = False
         for ax in self.axes:
-            ax.prepare(tick, rx, t)
+            if computed and clock() >= last:
+                break
+            computed = ax.prepare(tick, rx, t) or computed
+        if computed:
+            self._widen_spin(clock() - start)
+
+    def _widen_spin(self, prep_ns: int) -> None:
+        """The spin as wide as the axes' steps run ahead need (WAKE_MARGIN_NS)."""
+        cap = max(self._spin_base_ns, self.period_ns // 2)
+        prep_ns = min(prep_ns, cap)             # a VM pause inside it is no step's cost
+        decayed = self._prep_peak_ns - (self._prep_peak_ns >> 6)
+        self._prep_peak_ns = peak = prep_ns if prep_ns > decayed else decayed
+        self.ticker.spin_ns = min(max(self._spin_base_ns, peak + PREP_GUARD_NS + WAKE_MARGIN_NS), cap)
 
     def _running(self, wake: Wake) -> None:
         rx, t = self._rx_total(), self._run_time_s(wake.tick)

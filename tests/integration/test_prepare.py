@@ -107,3 +107,27 @@ def test_prepare_sends_the_same_commands_bit_for_bit(protocol, mode):
     assert rows_on == rows_off
     stale = [r for r in rows_on if r[-2] & int(schema.Flag.STALE_JOINT)]
     assert stale, "no tick saw stale feedback: the late arrivals did not happen"
+
+
+def test_the_spin_widens_to_hold_the_steps_run_ahead_and_narrows_again():
+    """loop.spin_us is the least: the steps of one cable fit in it and it stays; the steps of
+    many (a slow prepare) widen it to their time + the guard + a wake-up margin, at most half
+    the period; a VM pause inside a prepare is capped there, and the peak decays."""
+    from bowdend.runtime import daemon as dmod
+    cfg = make_cfg("loop.spin_us=200")
+    bus = build.open_bus(cfg)
+    try:
+        d = Daemon(cfg, bus, duration=0.1, realtime=False)
+        base = d.ticker.spin_ns
+        assert base == 200_000
+        d._widen_spin(30_000)                                # one cable: ~30 µs
+        assert d.ticker.spin_ns == base
+        d._widen_spin(250_000)                               # eight cables
+        assert d.ticker.spin_ns == 250_000 + dmod.PREP_GUARD_NS + dmod.WAKE_MARGIN_NS
+        d._widen_spin(40_000_000)                            # a 40 ms host pause mid-prepare
+        assert d.ticker.spin_ns == d.period_ns // 2
+        for _ in range(400):
+            d._widen_spin(30_000)
+        assert d.ticker.spin_ns == base
+    finally:
+        bus.shutdown()
