@@ -48,7 +48,7 @@ PREP_GUARD_NS = 60_000
 # The spin widens to hold every axis's step run ahead (several cables): the longest recent
 # prepare of all axes (a peak that decays by 1/64 a tick), the guard, and this much for the
 # sleep's wake-up to come late; never beyond half the period. loop.spin_us is the least.
-WAKE_MARGIN_NS = 100_000
+WAKE_MARGIN_NS = 40_000
 MISSED_BLOCK = 100             # ticks between two samples of the missed-deadline window
 
 
