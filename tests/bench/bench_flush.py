@@ -146,7 +146,7 @@ def serve(path: str, sched: str, volume: int, seconds: float, chunk_kib: int = 0
     the configured log.chunk_kib."""
     import mmap
     import struct
-    from bowdend.log.proc import ProcessLogWriter
+    from bowdend.log.ports import ProcAxis
     from bowdend.runtime.daemon import Daemon
     common.quiet_events()
     cfg = common.bench_cfg("log.writer=process", f"log.writer_sched={sched}",
@@ -158,17 +158,17 @@ def serve(path: str, sched: str, volume: int, seconds: float, chunk_kib: int = 0
         mm = mmap.mmap(f.fileno(), 8)
     put, tick = struct.Struct("<q").pack_into, schema.TickRecord
     with Volume(volume):
-        orig = ProcessLogWriter.write
+        orig = ProcAxis.write       # the loop writes every axis's records through its port (issue 19)
 
-        def write(w, rec):  # type: ignore[no-untyped-def]
-            orig(w, rec)
+        def write(port, rec):  # type: ignore[no-untyped-def]
+            orig(port, rec)
             if rec.__class__ is tick:
                 put(mm, 0, rec.t_ns)
-        ProcessLogWriter.write = write
+        ProcAxis.write = write      # type: ignore[method-assign]
         try:
             Daemon(cfg, bus, duration=seconds, log_path=path).run()
         finally:
-            ProcessLogWriter.write = orig
+            ProcAxis.write = orig   # type: ignore[method-assign]
 
 
 def kill_loss(kills: int, scheds: tuple[str, ...], volumes: tuple[int, ...], burners: int, log=print,
