@@ -23,7 +23,9 @@ import sys
 # instead of the installed package the daemon runs. The child drops that entry and imports
 # what its parent imports. Under journald its stderr (the daemon's) gets the priority prefixes
 # the daemon's has, so a helper's traceback is filed as an error (bowdend.events).
-_RUN = ("import runpy, sys; del sys.path[0]; from bowdend.events import journal_stderr; journal_stderr(); "
+_RUN = ("import os, runpy, sys; del sys.path[0]\n"
+        "if os.environ.get('JOURNAL_STREAM'):\n"
+        "    from bowdend.events import journal_stderr; journal_stderr()\n"
         "runpy.run_module(sys.argv.pop(1), run_name='__main__', alter_sys=True)")
 
 

@@ -89,17 +89,18 @@ def _const(pa: Any, value: str | None, n: int) -> Any:
 
 
 def _meta_period(meta: dict[str, str]) -> float | None:
-    """The log's ``period_s`` metadata, if it is a period."""
+    """The log's ``period_s`` metadata as a number (NaN when it is no period, as "0" or "inf"),
+    or None when it is missing or no number: then the ticks say (an older log)."""
     try:
         p = float(meta["period_s"])
     except (KeyError, TypeError, ValueError, OverflowError):
         return None
-    return p if math.isfinite(p) and p > 0 else None
+    return p if math.isfinite(p) and p > 0 else math.nan
 
 
 def _period(meta: dict[str, str], columns: list[dict[str, np.ndarray]]) -> float | None:
     """The loop period: the log's ``period_s``, else (older logs) from ``t_ns`` and ``tick`` of the
-    first and last tick, as :func:`bowdend.log.metadata.period_s` reads it."""
+    first and last tick, as :func:`bowdend.log.metadata.period_s` reads it; None if neither is one."""
     p = _meta_period(meta)
     if p is None:
         first = next((c for c in columns if len(c["tick"])), None)
@@ -226,8 +227,8 @@ class _Stream:
                 self._open(self.raw, self.source)
             if self.pending is not None:
                 self.pending.result()
-        except OSError as exc:
-            raise UsageError(f"{self.dest}: cannot write: {exc.strerror or exc}") from None
+        except Exception as exc:        # noqa: BLE001 - pyarrow raises OSError, ArrowInvalid (a ValueError), ...
+            raise UsageError(f"{self.dest}: cannot write: {_why(exc)}") from None
         self.pending = self.pool.submit(self.writer.write_table, table)
 
     def finish(self, tables: list[TickTable], source: str) -> None:
@@ -235,9 +236,11 @@ class _Stream:
         the log's metadata, the rename into place. :meth:`settle` waits for it."""
         if self.writer is None:         # no tick at all: an empty file of the schema
             self._open(tables[0].metadata if tables else {}, source)
-        self.pending = self.pool.submit(self._close)
+        self.pending = self.pool.submit(self._close, self.pending)
 
-    def _close(self) -> None:
+    def _close(self, last: Future[None] | None) -> None:
+        if last is not None:
+            last.result()               # the last row group's failure is the file's (done: one thread, in order)
         self.writer.close()
         os.replace(self.tmp, self.dest)
 
@@ -246,9 +249,9 @@ class _Stream:
         try:
             if self.pending is not None:
                 self.pending.result()
-        except OSError as exc:
+        except Exception as exc:        # noqa: BLE001 - as in _put
             self.abort()
-            raise UsageError(f"{self.dest}: cannot write: {exc.strerror or exc}") from None
+            raise UsageError(f"{self.dest}: cannot write: {_why(exc)}") from None
         except BaseException:
             self.abort()
             raise
@@ -264,6 +267,10 @@ class _Stream:
         self.tmp.unlink(missing_ok=True)
 
 
+def _why(exc: Exception) -> str:
+    return str(exc.strerror or exc) if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+
+
 def _export(pa: Any, pq: Any, pool: ThreadPoolExecutor, path: Path, dest: Path, log: str | None,
             axis: str | None) -> tuple[_Stream, list[TickTable], list[str]]:
     """One log read into a Parquet file whose end is still queued (``settle()`` it): the stream,
@@ -274,7 +281,7 @@ def _export(pa: Any, pq: Any, pool: ThreadPoolExecutor, path: Path, dest: Path, 
         stream.finish(tables, str(path))
     except OSError as exc:
         stream.abort()
-        raise UsageError(f"{dest}: cannot write: {exc.strerror or exc}") from None
+        raise UsageError(f"{dest}: cannot write: {_why(exc)}") from None
     except BaseException:
         stream.abort()
         raise
@@ -352,9 +359,8 @@ def export_dir(folder: Path, out: Path, axis: str | None = None) -> tuple[list[W
         stream, w, keep = last
         try:
             stream.settle()
-        except UsageError as exc:
+        except UsageError as exc:       # not written: an earlier export's part of that name stays
             written.remove(w)
-            keep.discard(w.path.name)
             errors.append(str(exc))
             code = max(code, 1)
             return

@@ -234,6 +234,8 @@ class Daemon:
         """Spin-window work before ``tick``'s deadline: take the frames that are there and,
         RUNNING, compute each axis's step and build its frames from them. The deadline uses
         them only if no frame came since."""
+        clock = self.clock
+        last = clock() + remaining_ns - PREP_GUARD_NS    # an axis not started by then is computed at the deadline
         self._now.tick = tick
         for io in self.ios:
             io.drain(tick)
@@ -241,9 +243,7 @@ class Daemon:
             return
         self.inputs.take_setpoints(True, tick, spin=True)
         rx, t = self._rx_total(), self._run_time_s(tick)
-        clock = self.clock
         start = clock()
-        last = start + remaining_ns - PREP_GUARD_NS      # an axis not started by then is computed at the deadline
         computed = False
         for ax in self.axes:
             if computed and clock() >= last:

@@ -139,6 +139,9 @@ def plugin_metadata(cfg: Config) -> dict[str, str]:
         for role, table, name in roles:
             if name not in table:
                 found[f"{ax.name}.{role}"] = registry.origin(table, name)
+            sim = registry.SIM_OF[table.group]
+            if cfg.sim.enabled and name not in sim:          # the simulated node came from a plugin too
+                found[f"{ax.name}.sim_{role}"] = registry.origin(sim, name)
     return {"plugins": json.dumps(found, sort_keys=True)} if found else {}
 
 

@@ -97,7 +97,8 @@ def test_bowdend_run_with_the_installed_plugin_end_to_end(target, tmp_path):
     meta = metadata_of(table)
     assert "protocol: labdrive" in meta["config"]
     plugins = json.loads(meta["plugins"])        # which package and version drove it
-    assert list(plugins) == ["axis0.motor"] and plugins["axis0.motor"].startswith("plugin 'labdrive' (bowdend-labdrive ")
+    assert set(plugins) == {"axis0.motor", "axis0.sim_motor"}     # the drive and its simulated node
+    assert all(v.startswith("plugin 'labdrive' (bowdend-labdrive ") for v in plugins.values())
 
 
 # --- in this process: the plugin's classes, found through the installed metadata ------------------

@@ -9,6 +9,7 @@ so nothing another test imported is reused.
 from __future__ import annotations
 
 import contextlib
+import json
 import io
 import itertools
 import os
@@ -229,5 +230,8 @@ def test_the_log_names_the_plugin_that_ran_and_nothing_for_built_in_protocols(in
     install("lab-drive", {"bowdend.motors": {"labmit": "bowdend.drivers.mit:MitDrive"},
                           "bowdend.sim_motors": {"labmit": "bowdend.drivers.sim.mit_node:SimMit"}})
     got = plugin_metadata(make_cfg("motor.protocol=labmit"))
-    assert got == {"plugins": '{"axis0.motor": "plugin \'labmit\' (lab-drive 1.0, bowdend.motors = '
-                              'bowdend.drivers.mit:MitDrive)"}'}
+    assert json.loads(got["plugins"]) == {
+        "axis0.motor": "plugin 'labmit' (lab-drive 1.0, bowdend.motors = bowdend.drivers.mit:MitDrive)",
+        "axis0.sim_motor": "plugin 'labmit' (lab-drive 1.0, bowdend.sim_motors = bowdend.drivers.sim.mit_node:SimMit)"}
+    got = plugin_metadata(make_cfg("motor.protocol=labmit", "sim.enabled=false", "can.interface=virtual"))
+    assert list(json.loads(got["plugins"])) == ["axis0.motor"]        # no simulated node ran

@@ -131,3 +131,34 @@ def test_the_spin_widens_to_hold_the_steps_run_ahead_and_narrows_again():
         assert d.ticker.spin_ns == base
     finally:
         bus.shutdown()
+
+
+def test_an_axis_is_not_started_in_the_spin_when_its_step_would_overrun_the_deadline():
+    """The cut-off is the deadline less the guard, counted from before the spin's drain: an axis
+    whose turn comes later is computed at the deadline (the same bit for bit, as tested above)."""
+    from types import SimpleNamespace as NS
+
+    from bowdend.runtime import daemon as dmod
+    now = [10**9]
+
+    class IO:
+        def drain(self, tick):
+            now[0] += 30_000                        # 30 µs of frames drained
+
+    class Ax:
+        def __init__(self):
+            self.started = None
+
+        def prepare(self, tick, rx, t):
+            self.started = now[0]
+            now[0] += 50_000                        # a 50 µs step
+            return True
+    axes = [Ax(), Ax()]
+    spins: list = []
+    d = NS(_now=NS(tick=0), ios=[IO()], phase=dmod.Phase.RUNNING, _stop_reason=None,
+           inputs=NS(take_setpoints=lambda *a, **k: None), _rx_total=lambda: 0, _run_time_s=lambda t: 0.0,
+           clock=lambda: now[0], axes=axes, _widen_spin=spins.append)
+    deadline = now[0] + 120_000
+    Daemon._idle(d, 5, 120_000)
+    assert axes[0].started is not None and axes[1].started is None     # 80 µs in: past the 60 µs cut-off
+    assert now[0] <= deadline and spins == [50_000]

@@ -109,6 +109,73 @@ def test_an_older_log_without_period_s_gets_the_whole_logs_period(tmp_path, monk
     assert len(periods) == 1 and periods.pop() == pytest.approx(want, rel=1e-12)
 
 
+class _Writer:
+    """pq.ParquetWriter that fails as told: ``fail_at`` (the n-th write_table raises ``exc``),
+    ``close_exc`` (close raises); ``calls`` counts the writes."""
+
+    def __init__(self, real, plan: dict):
+        self.real, self.plan = real, plan
+
+    def __call__(self, *a, **k):
+        outer = self
+
+        class W:
+            def __init__(self):
+                self.inner = outer.real(*a, **k)
+
+            def write_table(self, table):
+                outer.plan["calls"] = outer.plan.get("calls", 0) + 1
+                if outer.plan["calls"] == outer.plan.get("fail_at"):
+                    raise outer.plan["exc"]
+                self.inner.write_table(table)
+
+            def close(self):
+                if outer.plan.get("close_exc") is not None:
+                    raise outer.plan["close_exc"]
+                self.inner.close()
+        return W()
+
+
+def test_the_last_row_group_failing_fails_the_file(tmp_path, monkeypatch):
+    """The last write is the one nothing waits for but the file's end: its failure must not put a
+    short file in place as a success."""
+    monkeypatch.setattr(parquet, "ROW_GROUP", 128)
+    log = one_axis(tmp_path / "run.mcap", ticks=1500)
+    plan: dict = {}
+    monkeypatch.setattr(pq, "ParquetWriter", _Writer(pq.ParquetWriter, plan))
+    parquet.export_log(log, tmp_path / "count.parquet")          # how many writes this log takes
+    plan.update(fail_at=plan.pop("calls"), exc=OSError(28, "No space left on device"))
+    out = tmp_path / "out" / "run.parquet"
+    with pytest.raises(UsageError, match="cannot write: No space left on device"):
+        parquet.export_log(log, out)
+    assert plan["calls"] == plan["fail_at"] and not any(out.parent.iterdir())
+
+
+def test_an_arrow_error_while_writing_is_a_write_error_not_a_bad_log(tmp_path, monkeypatch):
+    monkeypatch.setattr(parquet, "ROW_GROUP", 128)
+    log = one_axis(tmp_path / "run.mcap", ticks=1500)
+    monkeypatch.setattr(pq, "ParquetWriter", _Writer(pq.ParquetWriter, {"fail_at": 3, "exc": pa.ArrowInvalid("boom")}))
+    with pytest.raises(UsageError, match="cannot write: ArrowInvalid: boom"):
+        parquet.export_log(log, tmp_path / "run.parquet")
+    assert not list(tmp_path.glob("*.parquet")) and not list(tmp_path.glob(".*"))
+
+
+def test_a_failed_re_export_keeps_the_earlier_part(tmp_path, monkeypatch):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    one_axis(logs / "r.mcap", ticks=600)
+    one_axis(logs / "s.mcap", ticks=300)
+    ds = tmp_path / "ds"
+    assert parquet.export_dir(logs, ds)[2] == 0
+    before = {p.relative_to(ds): p.read_bytes() for p in ds.rglob("*.parquet")}
+    monkeypatch.setattr(pq, "ParquetWriter", _Writer(pq.ParquetWriter, {"close_exc": OSError(28, "No space left")}))
+    written, errors, code = parquet.export_dir(logs, ds)
+    assert code == 1 and len(errors) == 2 and written == []
+    assert all("cannot write: No space left" in e for e in errors)
+    assert {p.relative_to(ds): p.read_bytes() for p in ds.rglob("*.parquet")} == before     # nothing lost
+    assert not list(ds.rglob(".*.tmp"))
+
+
 def test_a_write_that_fails_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.setattr(parquet, "ROW_GROUP", 128)
     log = one_axis(tmp_path / "run.mcap", ticks=1500)
