@@ -88,28 +88,16 @@ def _const(pa: Any, value: str | None, n: int) -> Any:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value], pa.string()))
 
 
-def _meta_period(meta: dict[str, str]) -> float | None:
-    """The log's ``period_s`` metadata as a number (NaN when it is no period, as "0" or "inf"),
-    or None when it is missing or no number: then the ticks say (an older log)."""
-    try:
-        p = float(meta["period_s"])
-    except (KeyError, TypeError, ValueError, OverflowError):
-        return None
-    return p if math.isfinite(p) and p > 0 else math.nan
-
-
 def _period(meta: dict[str, str], columns: list[dict[str, np.ndarray]]) -> float | None:
-    """The loop period: the log's ``period_s``, else (older logs) from ``t_ns`` and ``tick`` of the
-    first and last tick, as :func:`bowdend.log.metadata.period_s` reads it; None if neither is one."""
-    p = _meta_period(meta)
-    if p is None:
-        first = next((c for c in columns if len(c["tick"])), None)
-        last = next((c for c in reversed(columns) if len(c["tick"])), None)
-        p = 1e-3
-        if first is not None and last is not None:
-            k0, k1 = int(first["tick"][0]), int(last["tick"][-1])
-            if k1 > k0 and (first is not last or len(first["tick"]) > 1):
-                p = (int(last["t_ns"][-1]) - int(first["t_ns"][0])) / (k1 - k0) / 1e9
+    """The loop period (:func:`bowdend.log.metadata.period_from`, the ticks' ends taken from the
+    batches ``columns``); None if it is no period (a logged "0" or "nan")."""
+    from bowdend.log.metadata import period_from
+    ticks = [c for c in columns if len(c["tick"])]
+    ends = None
+    if ticks and (len(ticks) > 1 or len(ticks[0]["tick"]) > 1):
+        first, last = ticks[0], ticks[-1]
+        ends = (int(first["t_ns"][0]), int(last["t_ns"][-1]), int(first["tick"][0]), int(last["tick"][-1]))
+    p = period_from(meta, ends)
     return p if math.isfinite(p) and p > 0 else None
 
 
@@ -208,8 +196,9 @@ class _Stream:
 
     def batch(self, columns: dict[str, np.ndarray], log_time: np.ndarray, metadata: dict[str, dict[str, str]]) -> None:
         from bowdend.log.load import axis_metadata
+        from bowdend.log.metadata import logged_period
         self.raw, self.meta = metadata, axis_metadata(metadata, self.axis)
-        if _meta_period(self.meta) is None or self.held:
+        if logged_period(self.meta) is None or self.held:      # the period is the ticks': wait for the last
             self.held.append((columns, log_time))
             return
         self._put(arrow_batch(self.pa, columns, log_time, self.log, self.axis, self.meta,
@@ -350,13 +339,13 @@ def export_dir(folder: Path, out: Path, axis: str | None = None) -> tuple[list[W
     errors: list[str] = []
     code = 0
     kept: list[tuple[Path, set[str]]] = []
-    last: tuple[_Stream, Written, set[str]] | None = None
+    last: tuple[_Stream, Written] | None = None
 
     def settle() -> None:        # the file before this one: in place, or its failure reported
         nonlocal code
         if last is None:
             return
-        stream, w, keep = last
+        stream, w = last
         try:
             stream.settle()
         except UsageError as exc:       # not written: an earlier export's part of that name stays
@@ -388,7 +377,7 @@ def export_dir(folder: Path, out: Path, axis: str | None = None) -> tuple[list[W
                 w = Written(target, [str(path)], sum(len(t) for t in tables), [t.axis for t in tables], notes,
                             _damaged(tables))
                 written.append(w)
-                last = stream, w, keep
+                last = stream, w
         settle()
     for dest, keep in kept:      # every new file is in place: the parts of an earlier export not written now go
         for old in dest.glob("part-*.parquet"):

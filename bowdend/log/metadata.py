@@ -30,8 +30,6 @@ from dataclasses import MISSING, asdict, fields
 from enum import Enum
 from typing import Any, Mapping
 
-import numpy as np
-
 from bowdend import __version__
 from bowdend.control import adaptive as ad
 from bowdend.control import boucwen as bw
@@ -45,6 +43,7 @@ from bowdend.log.reader import TickTable
 from bowdend.log.sink import METADATA_NAME
 
 __all__ = ["KEYS", "AXIS_KEYS", "PARAMS_OF_MODE", "written", "metadata_of", "mode_of", "mode_label", "period_s",
+           "logged_period", "period_from",
            "controller_json", "rebuild", "params_from_metadata", "controller_from_metadata"]
 
 #: Every key :func:`written` may write (``controller_feedback`` only with feedback on).
@@ -125,14 +124,28 @@ def mode_label(meta: Mapping[str, str]) -> str:
 
 def period_s(table: TickTable) -> float:
     """The loop period of a log: the ``period_s`` metadata, else from ``t_ns`` and ``tick``."""
-    meta = metadata_of(table)
+    t, k = table["t_ns"], table["tick"]
+    return period_from(metadata_of(table), (int(t[0]), int(t[-1]), int(k[0]), int(k[-1])) if len(t) > 1 else None)
+
+
+def logged_period(meta: Mapping[str, str]) -> float | None:
+    """The ``period_s`` metadata as a number (any number, as logged), None if missing or none."""
     try:
         return float(meta["period_s"])
     except (KeyError, ValueError):
-        t, k = table["t_ns"].astype(np.int64), table["tick"].astype(np.int64)
-        if len(t) > 1 and k[-1] > k[0]:
-            return float(t[-1] - t[0]) / float(k[-1] - k[0]) / 1e9
-        return 1e-3
+        return None
+
+
+def period_from(meta: Mapping[str, str], ends: tuple[int, int, int, int] | None) -> float:
+    """:func:`period_s` from the metadata and ``ends`` = (first ``t_ns``, last ``t_ns``, first
+    ``tick``, last ``tick``) of at least two ticks (None: fewer): for a reader that holds the ticks
+    in parts (the Parquet export)."""
+    p = logged_period(meta)
+    if p is not None:
+        return p
+    if ends is not None and ends[3] > ends[2]:
+        return float(ends[1] - ends[0]) / float(ends[3] - ends[2]) / 1e9
+    return 1e-3
 
 
 def _value(tp: Any, v: Any, where: str) -> Any:
