@@ -217,7 +217,7 @@ class _Stream:
             if self.pending is not None:
                 self.pending.result()
         except Exception as exc:        # noqa: BLE001 - pyarrow raises OSError, ArrowInvalid (a ValueError), ...
-            raise UsageError(f"{self.dest}: cannot write: {_why(exc)}") from None
+            raise _cannot_write(self.dest, exc) from None
         self.pending = self.pool.submit(self.writer.write_table, table)
 
     def finish(self, tables: list[TickTable], source: str) -> None:
@@ -240,7 +240,7 @@ class _Stream:
                 self.pending.result()
         except Exception as exc:        # noqa: BLE001 - as in _put
             self.abort()
-            raise UsageError(f"{self.dest}: cannot write: {_why(exc)}") from None
+            raise _cannot_write(self.dest, exc) from None
         except BaseException:
             self.abort()
             raise
@@ -256,8 +256,10 @@ class _Stream:
         self.tmp.unlink(missing_ok=True)
 
 
-def _why(exc: Exception) -> str:
-    return str(exc.strerror or exc) if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+def _cannot_write(dest: Path, exc: Exception) -> UsageError:
+    """What a failed write says: an OSError its strerror, anything else (pyarrow's) its type too."""
+    why = str(exc.strerror or exc) if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+    return UsageError(f"{dest}: cannot write: {why}")
 
 
 def _export(pa: Any, pq: Any, pool: ThreadPoolExecutor, path: Path, dest: Path, log: str | None,
@@ -270,7 +272,7 @@ def _export(pa: Any, pq: Any, pool: ThreadPoolExecutor, path: Path, dest: Path, 
         stream.finish(tables, str(path))
     except OSError as exc:
         stream.abort()
-        raise UsageError(f"{dest}: cannot write: {_why(exc)}") from None
+        raise _cannot_write(dest, exc) from None
     except BaseException:
         stream.abort()
         raise
