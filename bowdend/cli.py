@@ -18,7 +18,7 @@ from bowdend import __version__, events
 from bowdend.config import Config
 from bowdend.runtime import build
 from bowdend.commands import install_signals, live_sinks, load_config, print_summary, resolve_log_path
-from bowdend.errors import EXIT_FAULT, EXIT_OK, EXIT_USAGE, BowdendError, ConfigError, UsageError
+from bowdend.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, BowdendError, ConfigError, UsageError
 
 # Commands whose only effect is what they print: a reader that went away (`| head`) is a
 # clean end for them, exit 0.
@@ -232,6 +232,9 @@ def main(argv: list[str] | None = None) -> int:
         what = "config error: " if isinstance(exc, ConfigError) else ""
         print(f"bowdend: {what}{exc}", file=sys.stderr)
         return EXIT_USAGE if isinstance(exc, (ConfigError, UsageError)) else EXIT_FAULT
+    except KeyboardInterrupt:      # Ctrl-C in a command without a drive (the loop turns SIGINT into a safe stop)
+        print("bowdend: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     try:
         if sys.stdout is not None:
             sys.stdout.flush()      # what is still buffered, so a closed pipe shows here, not at exit

@@ -21,6 +21,7 @@ EXIT_FAULT = 1         # fault, the drive brought to a safe state and confirmed
 EXIT_USAGE = 2         # config or usage error, before any CAN traffic
 EXIT_UNCONFIRMED = 3   # the drive was commanded and its stop could not be confirmed
 EXIT_DAMAGED = 4       # replay: the log is damaged (what could be read is reported)
+EXIT_INTERRUPTED = 130 # an offline command (replay, identify, an export) stopped by Ctrl-C (128 + SIGINT)
 
 
 class ConfigError(BowdendError):

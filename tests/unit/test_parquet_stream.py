@@ -200,3 +200,44 @@ def test_a_write_that_fails_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(UsageError, match="cannot write: No space left on device"):
         parquet.export_log(log, out)
     assert len(calls) >= 3 and not any(out.parent.iterdir())
+
+
+@pytest.mark.parametrize("logged", ["0", "nan", "-0.001", "1e999"])
+def test_a_logged_period_that_is_no_period_is_a_null_column(tmp_path, monkeypatch, logged):
+    """Crafted or broken metadata: a number that is no period gives nulls (not a computed period,
+    and the batches are not held back for one)."""
+    monkeypatch.setattr(parquet, "ROW_GROUP", 128)
+    recs, meta = synthetic_run("adaptive", ticks=600)
+    log = tmp_path / "odd.mcap"
+    write_log(log, recs, metadata={**meta, "period_s": logged}, chunk_size=4096)
+    f = pq.ParquetFile(parquet.export_log(log, tmp_path / "odd.parquet").path)
+    assert f.metadata.num_row_groups >= 4 and f.read().column("period_s").null_count == f.metadata.num_rows
+
+
+def test_ctrl_c_mid_export_is_one_line_exit_130_and_no_file(tmp_path):
+    """SIGINT while row groups are being written (the third write sends it): no traceback, the
+    hidden temporary file removed, nothing put in place."""
+    import os
+    import subprocess
+    import sys
+    log = one_axis(tmp_path / "run.mcap", ticks=1500)
+    out = tmp_path / "out" / "run.parquet"
+    code = (
+        "import os, signal, sys\n"
+        "import pyarrow.parquet as pq\n"
+        "from bowdend import cli\n"
+        "from bowdend.analysis import parquet\n"
+        "parquet.ROW_GROUP = 128\n"
+        "real, n = pq.ParquetWriter.write_table, [0]\n"
+        "def write_table(self, table, *a, **k):\n"
+        "    n[0] += 1\n"
+        "    if n[0] == 3:\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "    return real(self, table, *a, **k)\n"
+        "pq.ParquetWriter.write_table = write_table\n"
+        "sys.exit(cli.main(['replay', sys.argv[1], '--parquet', sys.argv[2]]))\n")
+    p = subprocess.run([sys.executable, "-c", code, str(log), str(out)], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert p.returncode == 130, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == "bowdend: interrupted" and "Traceback" not in p.stderr
+    assert not out.exists() and not list(out.parent.glob(".*"))
